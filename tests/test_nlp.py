@@ -82,30 +82,75 @@ def test_relaxed_nlp_equals_model_at_one_hot_points(name):
     assert np.abs(dyn).max() < 1e-8  # the rollout's SoC satisfies the NLP's dynamics
 
 
+@pytest.mark.parametrize("name,kind,n", [("hdudds_ext_bwd", "relaxed", 8), ("hdudds_bwd", "relaxed", 8),
+                                         ("hdudds_ext_bwd", "fixed", 8), ("hdudds_ext_bwd", "relaxed", 5)])
+def test_compiled_stage_derivatives_equal_casadi_ad_of_the_whole_nlp(name, kind, n, monkeypatch):
+    """The stage-wise gradient, Jacobian and Lagrangian Hessian handed to IPOPT equal CasADi's AD
+    of the assembled NLP (which is what IPOPT would otherwise get), at a random interior point.
+    The 5-step case runs without a C compiler (CasADi's virtual machine)."""
+    from phev_ocp import codegen
+    from phev_ocp.methods.nlp_ocp import build_ocp
+
+    if n == 5:
+        monkeypatch.setattr(codegen, "compiled_functions", lambda *a, **k: None)
+    pr = _problem("ipopt_relaxed", n, name)
+    m, inp = pr.model, pr.inputs
+    n = inp.n_steps
+    b = build_ocp(m, n, kind)
+    assert b.derivatives.backend == ("casadi-vm" if n == 5 else "c")
+    nlp, lay = b.nlp, b.layout
+    rng = np.random.default_rng(3)
+    w = rng.uniform(0.05, 0.9, nlp["x"].size1())
+    en = rng.uniform(0.2, 0.8, n)
+    gw = rng.dirichlet(np.ones(m.n_gears), n).T
+    x0 = m.x_vector(0.3, 1, 4) if m.extended else np.array([0.3])
+    v = np.tile(np.array([[900.0], [30.0], [29.0]]), (1, n))
+    p = lay.pack_p(v, x0, m.default_p(), *(() if kind != "fixed" else (en, gw)))
+    lam_g = rng.normal(size=nlp["g"].size1())
+    lag = 0.7 * nlp["f"] + ca.dot(ca.SX(lam_g), nlp["g"])
+    ref = ca.Function("ref", [nlp["x"], nlp["p"]],
+                      [ca.gradient(nlp["f"], nlp["x"]), ca.jacobian(nlp["g"], nlp["x"]),
+                       ca.triu(ca.hessian(lag, nlp["x"])[0]), nlp["f"], nlp["g"]])(w, p)
+    d = b.derivatives
+    f, grad = d.grad_f(w, p)
+    g, jac = d.jac_g(w, p)
+    hess = d.hess_lag(w, p, 0.7, lam_g)
+    def close(a, r):
+        a, r = np.asarray(ca.densify(a)), np.asarray(ca.densify(r))
+        assert np.abs(a - r).max() <= 1e-9 * max(1.0, np.abs(r).max())
+    for a, r in ((grad, ref[0]), (jac, ref[1]), (hess, ref[2]), (f, ref[3]), (g, ref[4])):
+        close(a, r)
+    assert float(ca.norm_inf(ca.densify(ref[2]))) > 0  # a Hessian that is not trivially zero
+
+
 def test_relaxed_converges_and_rounded_is_integer_feasible_and_compared_with_dp():
-    relaxed = solve(_problem("ipopt_relaxed"))
+    # A 30-step horizon moves SoC by ~1e-3, so fuel is very sensitive to SoC(t_f) and to DP's
+    # terminal tolerance: every method is compared at DP's own final SoC, with a fine SoC grid.
+    assert "dp" in SOLVERS  # the DP is part of the package: a cross-check must not skip
+    dp = solve(_problem("dp_paper", **{"solver.soc_levels": 1001}))
+    assert dp.status == "ok"
+    socf = dp.summary["soc_final"]
+    relaxed = solve(_problem("ipopt_relaxed", soc_final=socf))
     assert relaxed.status == "ok", relaxed.message
     assert relaxed.method == "nlp-relaxed"
     assert relaxed.metadata["return_status"] == "Solve_Succeeded"
-    rounded = solve(_problem("nlp_rounded"))
+    rounded = solve(_problem("nlp_rounded", soc_final=socf))
     assert rounded.status == "ok", rounded.message
     assert rounded.method == "nlp-rounded"
     t = rounded.trajectory
     assert set(np.unique(t["engine_on"])) <= {0.0, 1.0}
-    assert abs(rounded.summary["soc_final"] - 0.30) < 1e-4
+    assert abs(rounded.summary["soc_final"] - socf) < 1e-6
     # the reported fuel is the model's re-simulation of the integer controls
-    m = _problem("nlp_rounded").model
-    U = controls_matrix(m, t["engine_torque_ref_nm"], t["engine_on"], t["gear"])
-    sim = rollout(m, _problem("nlp_rounded").inputs, _problem("nlp_rounded").x0(), U)
+    pr = _problem("nlp_rounded")
+    U = controls_matrix(pr.model, t["engine_torque_ref_nm"], t["engine_on"], t["gear"])
+    sim = rollout(pr.model, pr.inputs, pr.x0(), U)
     assert sim["fuel_kg"].sum() == pytest.approx(rounded.summary["fuel_kg"], rel=1e-9)
-    assert relaxed.summary["fuel_l"] <= rounded.summary["fuel_l"] + 1e-9
-    assert "dp" in SOLVERS  # the DP is part of the package: a cross-check must not skip
-    dp = solve(_problem("dp_fast"))
-    assert dp.status == "ok"
-    # the relaxation is no higher than DP (DP grid error allowance 2 %)
+    # IPOPT returns a *local* optimum of the non-convex relaxation: here it lies 0.6 % above DP
+    # (docs/nlp.md, "What the relaxed value bounds"); far above DP would be a bug
     assert relaxed.summary["fuel_l"] <= dp.summary["fuel_l"] * 1.02
-    # the integer NLP result cannot beat DP by more than DP's grid error
-    assert rounded.summary["fuel_l"] >= dp.summary["fuel_l"] * 0.97
+    # the integer NLP result is within the issue's 3 % of DP, and cannot beat DP by more than
+    # DP's grid error
+    assert dp.summary["fuel_l"] * 0.99 <= rounded.summary["fuel_l"] <= dp.summary["fuel_l"] * 1.03
 
 
 def test_non_converging_ipopt_is_failed_never_ok():

@@ -26,12 +26,7 @@ re-simulation of the DP's control sequence through ``model.step``.
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import os
-import platform
-import shutil
-import subprocess
-import tempfile
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -41,6 +36,7 @@ from typing import Any, Mapping
 import casadi as ca
 import numpy as np
 
+from .. import codegen
 from ..errors import InputError
 from ..progress import progress
 from ..registry import SOLVERS
@@ -254,54 +250,12 @@ CASADI_SYMBOL_EXPORT int dp_eval_cols(long long n, int nthreads, const double* X
 """
 
 
-def cache_dir() -> Path:
-    """Folder for compiled tabulation libraries (``$PHEV_OCP_CACHE`` or the user cache)."""
-    env = os.environ.get("PHEV_OCP_CACHE")
-    if env:
-        return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "phev_ocp" / "dp"
-
-
 def _compile(fun: ca.Function) -> Path | None:
     """Generate C for ``fun`` plus the threaded column loop, compile it (cached by a hash of the
-    source).  Returns the library path, or None when no compiler works."""
-    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
-    if cc is None:
-        return None
-    with tempfile.TemporaryDirectory() as tmp:
-        cwd = os.getcwd()
-        try:
-            os.chdir(tmp)
-            fun.generate("dp_tab.c", {"with_header": False})
-        finally:
-            os.chdir(cwd)
-        src = Path(tmp, "dp_tab.c").read_text() + _WRAPPER_C
-    flags = ["-O3", "-fPIC", "-shared", "-fopenmp"]
-    key = hashlib.sha256((src + " ".join(flags) + platform.machine() + ca.__version__).encode()).hexdigest()[:20]
-    try:
-        out_dir = cache_dir()
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        out_dir = Path(tempfile.gettempdir()) / "phev_ocp_dp_cache"
-        out_dir.mkdir(parents=True, exist_ok=True)
-    lib = out_dir / f"dp_tab_{key}.so"
-    if lib.is_file():
-        return lib
-    csrc = out_dir / f".dp_tab_{key}_{os.getpid()}.c"
-    tmp_lib = out_dir / f".dp_tab_{key}_{os.getpid()}.so"
-    csrc.write_text(src)
-    try:
-        for fl in (flags, flags[:-1]):  # without OpenMP if the compiler lacks it
-            proc = subprocess.run([cc, *fl, str(csrc), "-o", str(tmp_lib), "-lm"], capture_output=True)
-            if proc.returncode == 0:
-                os.replace(tmp_lib, lib)  # atomic: concurrent solvers never load a partial file
-                return lib
-        return None
-    finally:
-        for f in (csrc, tmp_lib):
-            if f.exists():
-                f.unlink()
+    source, see :mod:`phev_ocp.codegen`).  Returns the library path, or None when no compiler works."""
+    src = codegen.generate_source([fun], "dp_tab") + _WRAPPER_C
+    flags = ["-O3", "-fopenmp"]
+    return codegen.compile_source(src, "dp_tab", "dp", [flags, flags[:-1]])  # without OpenMP if unsupported
 
 
 class ColumnEvaluator:

@@ -8,8 +8,11 @@ Registered methods
     every integer-feasible control sequence with the same cost); IPOPT only guarantees a local
     optimum, so it is a bound in practice, not in proof.
 ``nlp-rounded``
-    The relaxed solve, then sum-up rounding with a minimum dwell time and the per-step mode
-    mask, then the NLP in tau_eR alone with the integers fixed; re-simulated through the model.
+    The relaxed solve, then integer recovery, then the NLP in tau_eR alone with the integers
+    fixed; re-simulated through the model.  Recovery (``gear_rounding``): ``costate`` (default)
+    picks the mode sequence minimising the relaxation's costate-priced Hamiltonian with the
+    model's exact transition costs (:mod:`.nlp_sequence`); ``ratio`` / ``sur`` round the relaxed
+    weights with a minimum dwell time and the per-step mode mask (:mod:`.nlp_rounding`).
 ``minlp``
     Bonmin on the relaxed formulation with gears and engine status declared discrete.
 
@@ -36,7 +39,8 @@ from ..errors import InputError
 from ..registry import SOLVERS
 from ..results import Result, controls_matrix, result_from_controls, rollout
 from .nlp_modes import ecms_warm_start, mode_table
-from .nlp_ocp import TAU_SCALE, build_ocp
+from .nlp_ocp import FUEL_SCALE, SOC_EQ_SCALE, TAU_SCALE, build_ocp
+from .nlp_sequence import soc_targeting_lambda
 from .nlp_rounding import round_modes
 
 DEFAULT_IPOPT = {"print_level": 0, "sb": "yes", "max_iter": 3000, "tol": 1e-6, "mu_strategy": "monotone"}
@@ -55,13 +59,13 @@ _EXTRA = {
     "nlp-relaxed": {},
     "nlp-rounded": {"min_dwell_steps": (int, "a whole number >= 1"),
                     "engine_min_dwell_steps": (int, "a whole number >= 1"),
-                    "gear_rounding": (str, "ratio or sur"),
+                    "gear_rounding": (str, "costate, ratio or sur"),
                     "max_rounding_attempts": (int, "a whole number 1..4")},
     "minlp": {"bonmin": (dict, "a mapping of Bonmin options"),
               "max_steps": (int, "a whole number >= 1")},
 }
 _DEFAULTS = {"ipopt": {}, "warm_start": "ecms", "dp_preset": "dp_fast", "perspective": True,
-             "tau_regularization": 0.0, "relaxed_without_transients": False, "min_dwell_steps": 3, "engine_min_dwell_steps": 3, "gear_rounding": "ratio",
+             "tau_regularization": 0.0, "relaxed_without_transients": False, "min_dwell_steps": 3, "engine_min_dwell_steps": 3, "gear_rounding": "costate",
              "max_rounding_attempts": 4, "bonmin": {}, "max_steps": 60}
 
 
@@ -86,7 +90,7 @@ def _validate(method: str, options: Mapping[str, Any], source: str) -> dict:
             raise InputError(source, k, val, what)
         if typ in (int, float) and val < (1 if typ is int else 0):
             raise InputError(source, k, val, what)
-        if k == "gear_rounding" and val not in ("ratio", "sur"):
+        if k == "gear_rounding" and val not in ("costate", "ratio", "sur"):
             raise InputError(source, k, val, what)
         if k == "max_rounding_attempts" and val > 4:
             raise InputError(source, k, val, what)
@@ -94,6 +98,18 @@ def _validate(method: str, options: Mapping[str, Any], source: str) -> dict:
             raise InputError(source, k, val, what)
         out[k] = val
     return out
+
+
+def soc_window(model, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of the NLP's SoC variables: the battery's SoC window (the model's soc_min / soc_max
+    margins, which the NLP enforces as variable bounds)."""
+    b = model.params.battery
+    return np.full(n, b.soc_min_fraction), np.full(n, b.soc_max_fraction)
+
+
+def _scalars(info: Mapping[str, Any]) -> dict:
+    """The scalar entries of an info dict (arrays stay out of Result metadata)."""
+    return {k: v for k, v in info.items() if isinstance(v, (bool, int, float, str)) or v is None}
 
 
 _DP_CACHE: dict = {}
@@ -189,8 +205,9 @@ class _NLPBase:
         soc_traj = np.append(sim["x"][0, 1:], sim["x_final"][0])
         lay = built.layout
         w0 = lay.pack_w(soc_traj, U0[0], b0, U0[1], U0[2:])
-        lbx = lay.pack_w(np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros((m.n_gears, n)))
-        ubx = lay.pack_w(np.ones(n), np.full(n, TAU_UB_NM), bub, table.engine_mask.astype(float),
+        lo, hi = soc_window(m, n)
+        lbx = lay.pack_w(lo, np.zeros(n), np.zeros(n), np.zeros(n), np.zeros((m.n_gears, n)))
+        ubx = lay.pack_w(hi, np.full(n, TAU_UB_NM), bub, table.engine_mask.astype(float),
                          table.gear_mask.astype(float))
         lbx[n - 1] = ubx[n - 1] = problem.soc_final
         pm = np.asarray(m.default_p(), dtype=float).ravel().copy()
@@ -208,8 +225,12 @@ class _NLPBase:
         meta = {"build_s": built.build_s, "solver_create_s": t_create,
                 "solve_s": time.perf_counter() - t0, "return_status": stats.get("return_status"),
                 "iter_count": stats.get("iter_count"), "success": bool(stats.get("success")),
-                "objective_fuel_g": float(sol["f"]), **info}
+                "objective_fuel_g": float(sol["f"]),
+                "derivatives": built.derivatives.backend if built.derivatives is not None else "casadi-ad",
+                **info}
         d = lay.split_w(np.asarray(sol["x"]))
+        # multipliers of the SoC-defect rows (row 0 of every step's block): the costate
+        d["lam_soc_defect"] = np.asarray(sol["lam_g"]).ravel()[0::built.n_g // n]
         return m, inp, n, x0, table, d, meta
 
     def _fail_or_ok(self, meta):
@@ -255,6 +276,53 @@ class RoundedNLP(_NLPBase):
         m, inp, n, x0, table, d, meta = self._solve_relaxed(problem)
         relaxed_ok = meta["success"]
         meta = {"relaxed": meta}
+        if self.options["gear_rounding"] == "costate":
+            res2 = self._costate_rounding(problem, x0, d, relaxed_ok, meta)
+        else:
+            res2 = self._weight_rounding(problem, table, d, meta)
+        if not relaxed_ok and res2.status == "ok":
+            res2.message = ("relaxed stage did not converge (" + meta["relaxed"]["return_status"] +
+                            "); rounded from its last iterate")
+        return res2
+
+    def _costate_rounding(self, problem, x0, d, relaxed_ok, meta) -> Result:
+        """Modes from the relaxation's costate: the exact transition-cost Viterbi of
+        :mod:`.nlp_sequence`, with the price of charge scaled until SoC_f is bracketed."""
+        m, inp = problem.model, problem.inputs
+        n = inp.n_steps
+        t0 = time.perf_counter()
+        if relaxed_ok:
+            # lam_g of the defect row (soc_next - soc)/SOC_EQ_SCALE in an objective in grams:
+            # -lam_g * FUEL_SCALE / SOC_EQ_SCALE is kg of fuel per unit of SoC (sign checked
+            # by finite differences, tests/test_nlp.py)
+            lam = np.clip(np.nan_to_num(-d["lam_soc_defect"] * FUEL_SCALE / SOC_EQ_SCALE), 0.0, None)
+            source = "relaxed NLP multipliers"
+        else:
+            # the multipliers of a non-converged iterate are no costate; a constant price whose
+            # scale is bisected below does as well (docs/nlp.md)
+            lam = np.ones(n)
+            source = "constant (relaxation not converged)"
+        soc_traj = np.append(x0[0], d["soc"][:-1])
+        gear, en, tau, info = soc_targeting_lambda(m, inp, soc_traj, lam, n, problem.soc_final, x0=x0)
+        meta["rounding_s"] = time.perf_counter() - t0
+        meta["rounding"] = {"method": "costate", "price_source": source, **_scalars(info)}
+        candidates = [("above", gear, en, tau)]
+        other = info.get("other")
+        if other:
+            candidates.append(("other", other["gear"], other["engine_on"], other["tau_eR_nm"]))
+        attempts = []
+        for label, g_, e_, t_ in candidates[: max(1, self.options["max_rounding_attempts"])]:
+            res2 = self.resolve_fixed(problem, g_, e_, t_, meta)
+            attempts.append({"sequence": label, "status": res2.status,
+                             "return_status": res2.metadata["fixed"]["return_status"]})
+            if res2.status == "ok":
+                break
+        res2.metadata["rounding_attempts"] = attempts
+        return res2
+
+    def _weight_rounding(self, problem, table, d, meta) -> Result:
+        """Sum-up / ratio rounding of the relaxed weights (dwell, mask)."""
+        m = problem.model
         # If the rounded engine schedule cannot reach SoC_f, the fixed NLP is infeasible: bias
         # the engine weights towards "on" where the relaxation used the engine at all and retry.
         attempts = []
@@ -272,8 +340,6 @@ class RoundedNLP(_NLPBase):
             if res2.status == "ok":
                 break
         res2.metadata["rounding_attempts"] = attempts
-        if not relaxed_ok and res2.status == "ok":
-            res2.message = "relaxed stage did not converge (" + meta["relaxed"]["return_status"] + "); rounded from its last iterate"
         return res2
 
     def resolve_fixed(self, problem, gear, en, tau_guess, meta=None) -> Result:
@@ -294,8 +360,9 @@ class RoundedNLP(_NLPBase):
         bub, b0 = self._brake_guess(inp, sim, n)
         lay = built.layout
         w0 = lay.pack_w(np.append(sim["x"][0, 1:], sim["x_final"][0]), tau0, b0)
-        lbx = lay.pack_w(np.zeros(n), np.zeros(n), np.zeros(n))
-        ubx = lay.pack_w(np.ones(n), np.where(en > 0.5, TAU_UB_NM, 0.0), bub)
+        lo, hi = soc_window(m, n)
+        lbx = lay.pack_w(lo, np.zeros(n), np.zeros(n))
+        ubx = lay.pack_w(hi, np.where(en > 0.5, TAU_UB_NM, 0.0), bub)
         lbx[n - 1] = ubx[n - 1] = problem.soc_final
         p = lay.pack_p(inp.v, x0, m.default_p(), en, G)
         t0 = time.perf_counter()

@@ -19,7 +19,8 @@ For EXT-BWD the model's extra states (previous engine status and gear) are the p
 step's controls (eq. 34), so they are substituted, not optimised: only SoC is a state.
 
 Constraints: ``(step(x_k, u_k).soc_next - soc[k]) / SOC_EQ_SCALE = 0``, every model margin
-divided by a per-name scale ``>= 0``, ``sum g = 1``.  ``soc[N-1] = soc_f`` is a variable bound.
+divided by a per-name scale ``>= 0``, ``sum g = 1``.  ``soc[N-1] = soc_f`` is a variable bound, and
+so are the margins of ``BOUND_MARGINS`` (the SoC window on ``soc``, ``tau_eR >= 0``).
 """
 from __future__ import annotations
 
@@ -30,6 +31,7 @@ import casadi as ca
 import numpy as np
 
 from ..models.signature import MARGIN_NAMES
+from .nlp_stage import StageDerivatives, build_stage_derivatives
 
 TAU_SCALE = 1000.0  # N m per scaled unit of tau_eR
 SOC_EQ_SCALE = 1e-4  # SoC change in one step is ~1e-4: the defect is expressed in that unit
@@ -50,6 +52,11 @@ MARGIN_SCALES = {
     "mg_torque_max_nm": 1e3, "mg_torque_min_nm": 1e3, "mg_speed_max_radps": 1e2,
 }
 KINDS = ("relaxed", "fixed", "minlp")
+# Margins that are simple bounds of NLP variables at every feasible point (SoC(k+1) is the
+# variable soc[k] once the dynamics hold; tau_eR >= 0 is its lower bound): they go to lbx/ubx,
+# which keeps three rows per step out of IPOPT's KKT system.
+BOUND_MARGINS = ("soc_min", "soc_max", "engine_torque_min_nm")
+NLP_MARGINS = tuple(m for m in MARGIN_NAMES if m not in BOUND_MARGINS)
 
 
 @dataclass
@@ -107,6 +114,7 @@ class BuiltOCP:
     discrete: list
     build_s: float
     n_g: int
+    derivatives: StageDerivatives | None = None
     _solvers: dict = field(default_factory=dict, repr=False)
 
     def solver(self, plugin: str, opts: dict) -> tuple[ca.Function, float]:
@@ -117,6 +125,9 @@ class BuiltOCP:
             full = dict(opts)
             if plugin == "bonmin":
                 full["discrete"] = self.discrete
+            if self.derivatives is not None:
+                full.update(grad_f=self.derivatives.grad_f, jac_g=self.derivatives.jac_g,
+                            hess_lag=self.derivatives.hess_lag)
             self._solvers[key] = (ca.nlpsol(f"ocp_{self.layout.kind}_{plugin}", plugin, self.nlp, full),
                                   time.perf_counter() - t0)
             return self._solvers[key][0], self._solvers[key][1]
@@ -136,8 +147,81 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 _CACHE: dict = {}
 
 
+def _stage_function(model, kind: str, perspective: bool, tau_regularization: float) -> ca.Function:
+    """SX Function ``(zp, z, v, pm) -> (f, g)`` of one step of the NLP (module doc).
+
+    ``zp = (soc, engine_on, gear_1..n)`` of the previous step (for step 0: the initial state),
+    ``z = (soc, tau / TAU_SCALE, brake / TAU_SCALE, engine_on, gear_1..n)`` of this step,
+    ``v`` the external inputs, ``pm`` the model parameters.
+    """
+    ng = model.n_gears
+    integers_var = kind != "fixed"
+    zp = ca.SX.sym("zp", 2 + ng)
+    z = ca.SX.sym("z", 4 + ng)
+    vk = ca.SX.sym("v", 3)
+    pm = ca.SX.sym("pm", len(model.signature.p))
+    soc_start, en_prev, g_prev = zp[0], zp[1], zp[2:]
+    soc, tau, brk, en, g = z[0], z[1], z[2], z[3], z[4:]
+    X = ca.vertcat(soc_start, en_prev, g_prev) if model.extended else soc_start
+    # wheel brake torque: the driveline sees tau_w + brake (module doc, "brakes")
+    v = ca.vertcat(vk[0] + brk * TAU_SCALE, vk[1], vk[2])
+    res = model.step(x=X, u=ca.vertcat(tau * TAU_SCALE, en, g), v=v, p=pm)
+    margins = res["margins"]
+    fuel = res["fuel_kg"]
+    if perspective and integers_var:
+        # Same step, engine forced on: exact at en in {0, 1}, the perspective between (module doc)
+        res_on = model.step(x=X, u=ca.vertcat(tau * TAU_SCALE, 1, g), v=v, p=pm)
+        fuel = en * res_on["fuel_kg"]
+        rows = []
+        for i, name in enumerate(MARGIN_NAMES):
+            if name == "engine_torque_max_nm":
+                rows.append(res_on["margins"][i])
+            elif name in ("engine_speed_min_radps", "engine_speed_max_radps"):
+                rows.append(en * res_on["margins"][i])
+            else:
+                rows.append(margins[i])
+        margins = ca.vertcat(*rows)
+    # tau_req - tau_MG,min from outputs: margin_mg_min - brake_power / omega_MG (eq. 13 inverted).
+    # The two fmax branches cancel, so this is smooth and keeps its gradient where the M/G is
+    # clipped -- which is what lets IPOPT return from there.
+    moving = v[1] > 1e-6  # a parameter: at standstill omega_MG = 0 and no brake term
+    i_min = MARGIN_NAMES.index("mg_torque_min_nm")
+    req_minus_min = margins[i_min] - moving * res["brake_power_w"] / ca.fmax(res["omega_mg_radps"], 1e-3)
+    margins = ca.vertcat(margins[:i_min], req_minus_min, margins[i_min + 1:])
+    margins = ca.vertcat(*[margins[MARGIN_NAMES.index(m)] / MARGIN_SCALES[m] for m in NLP_MARGINS])
+    blocks = [(res["x_next"][0] - soc) / SOC_EQ_SCALE, margins]
+    if integers_var:
+        blocks.append(ca.sum1(g) - 1)
+    f = fuel / FUEL_SCALE
+    if tau_regularization:
+        # tau_eR has no effect while the engine is off: a tiny penalty removes that null space
+        f = f + tau_regularization * tau ** 2
+    return ca.Function("nlp_stage", [zp, z, vk, pm], [f, ca.vertcat(*blocks)], ["zp", "z", "v", "pm"], ["f", "g"])
+
+
+def _stage_args(model, lay: "OCPLayout", w, pvec):
+    """Stage inputs of every step, (Zp, Z, V, PM) as matrices with one column per step, from the
+    NLP vector ``w`` and parameter vector ``pvec`` (SX or MX)."""
+    n, ng, npm = lay.n, lay.n_gears, lay.np_model
+    soc, tau, brk = w[:n].T, w[n:2 * n].T, w[2 * n:3 * n].T
+    V = ca.reshape(pvec[:3 * n], 3, n)
+    x0 = pvec[3 * n:3 * n + model.nx]
+    pm = pvec[3 * n + model.nx:3 * n + model.nx + npm]
+    rest = w[3 * n:] if lay.integers_are_variables else pvec[3 * n + model.nx + npm:]
+    en = rest[:n].T
+    g = ca.reshape(rest[n:], ng, n)
+    if model.extended:
+        en0, g0 = x0[1], x0[2:2 + ng]
+    else:  # BWD has no previous-mode state; the stage ignores these entries
+        en0, g0 = ca.DM.zeros(1, 1), ca.DM.zeros(ng, 1)
+    Zp = ca.vertcat(ca.horzcat(x0[0], soc[:, :n - 1]), ca.horzcat(en0, en[:, :n - 1]),
+                    ca.horzcat(g0, g[:, :n - 1]))
+    Z = ca.vertcat(soc, tau, brk, en, g)
+    return Zp, Z, V, ca.repmat(pm, 1, n)
+
+
 def build_ocp(model, n: int, kind: str = "relaxed", perspective: bool = True,
-              symbolic: str = "SX", tau_regularization: float = 0.0) -> BuiltOCP:
+              tau_regularization: float = 0.0, compiled_derivatives: bool = True) -> BuiltOCP:
     """Build (or fetch from the cache) the full-cycle NLP for ``model`` over ``n`` steps.
 
     Parameters
@@ -149,6 +233,13 @@ def build_ocp(model, n: int, kind: str = "relaxed", perspective: bool = True,
         ``relaxed``: gears and engine status are continuous variables in [0, 1];
         ``fixed``: they are parameters (the NLP in tau_eR alone);
         ``minlp``: as relaxed, with the integer flags Bonmin needs.
+    perspective : bool
+        Engine fuel and limits from the engine-on evaluation (module doc).
+    tau_regularization : float
+        Weight of a small penalty on tau_eR^2 (scaled units).
+    compiled_derivatives : bool
+        Give the solver the stage-wise derivatives of :mod:`.nlp_stage` (generated C when a
+        compiler is available); False lets CasADi differentiate the whole NLP graph.
 
     Returns
     -------
@@ -156,7 +247,7 @@ def build_ocp(model, n: int, kind: str = "relaxed", perspective: bool = True,
     """
     if kind not in KINDS:
         raise ValueError(kind)
-    key = (id(model), model.name, n, kind, perspective, symbolic, tau_regularization)
+    key = (id(model), model.name, n, kind, perspective, tau_regularization, compiled_derivatives)
     hit = _CACHE.get(key)
     if hit is not None and hit[0] is model:
         return hit[1]
@@ -164,88 +255,27 @@ def build_ocp(model, n: int, kind: str = "relaxed", perspective: bool = True,
     ng = model.n_gears
     npm = len(model.signature.p)
     lay = OCPLayout(n=n, n_gears=ng, kind=kind, nx=model.nx, np_model=npm)
-    S = ca.MX if symbolic == "MX" else ca.SX
     nw = lay.nw
     npar = 3 * n + model.nx + npm + (0 if lay.integers_are_variables else n * (1 + ng))
-    w = S.sym("w", nw)
-    pvec = S.sym("p", npar)
-    soc = w[:n].T
-    tau = w[n:2 * n].T
-    brk = w[2 * n:3 * n].T
-    v = ca.reshape(pvec[:3 * n], 3, n)
-    x0 = pvec[3 * n:3 * n + model.nx]
-    pm = pvec[3 * n + model.nx:3 * n + model.nx + npm]
-    rest = w[3 * n:] if lay.integers_are_variables else pvec[3 * n + model.nx + npm:]
-    en = rest[:n].T
-    g = ca.reshape(rest[n:], ng, n)
-    soc_start = ca.horzcat(x0[0], soc[:, :n - 1])
-    if model.extended:
-        en_prev = ca.horzcat(x0[1], en[:, :n - 1])
-        g_prev = ca.horzcat(x0[2:2 + ng], g[:, :n - 1])
-        X = ca.vertcat(soc_start, en_prev, g_prev)
-    else:
-        X = soc_start
-    U = ca.vertcat(tau * TAU_SCALE, en, g)
-    F = model.step.map(n)
-    P = ca.repmat(pm, 1, n)
-    # wheel brake torque: the driveline sees tau_w + brake (module doc, "brakes")
-    v = ca.vertcat(v[0, :] + brk * TAU_SCALE, v[1:, :])
-    res = F(x=X, u=U, v=v, p=P)
-    soc_next = res["x_next"][0, :]
-    margins = res["margins"]
-    fuel = res["fuel_kg"]
-    if perspective and lay.integers_are_variables:
-        # Same step, engine forced on: exact at en in {0, 1}, the perspective between (module doc)
-        res_on = F(x=X, u=ca.vertcat(tau * TAU_SCALE, ca.DM.ones(1, n), g), v=v, p=P)
-        fuel = en * res_on["fuel_kg"]
-        rows = []
-        for i, name in enumerate(MARGIN_NAMES):
-            if name == "engine_torque_max_nm":
-                rows.append(res_on["margins"][i, :])
-            elif name in ("engine_speed_min_radps", "engine_speed_max_radps"):
-                rows.append(en * res_on["margins"][i, :])
-            else:
-                rows.append(margins[i, :])
-        margins = ca.vertcat(*rows)
-    # tau_req - tau_MG,min from outputs: margin_mg_min - brake_power / omega_MG (eq. 13 inverted).
-    # The two fmax branches cancel, so this is smooth and keeps its gradient where the M/G is
-    # clipped -- which is what lets IPOPT return from there.
-    moving = v[1, :] > 1e-6  # a parameter: at standstill omega_MG = 0 and no brake term
-    i_min = MARGIN_NAMES.index("mg_torque_min_nm")
-    req_minus_min = margins[i_min, :] - moving * res["brake_power_w"] / ca.fmax(res["omega_mg_radps"], 1e-3)
-    margins = ca.vertcat(margins[:i_min, :], req_minus_min, margins[i_min + 1:, :])
-    scales = ca.DM([MARGIN_SCALES[m] for m in MARGIN_NAMES])
-    margins = margins / ca.repmat(scales, 1, n)
-    dyn = (soc_next - soc) / SOC_EQ_SCALE
-    # interleave per step (dynamics, margins[, sum g - 1]) to keep the KKT matrix banded
-    blocks = [dyn, margins]
-    lb_m = np.zeros(len(MARGIN_NAMES))
-    lb_m[MARGIN_NAMES.index("mg_torque_min_nm")] = MG_MIN_BACKOFF_NM / MARGIN_SCALES["mg_torque_min_nm"]
-    lb = [np.zeros(1), lb_m]
-    ub = [np.zeros(1), np.full(len(MARGIN_NAMES), np.inf)]
-    if lay.integers_are_variables:
-        blocks.append(ca.sum1(g) - 1)
-        lb.append(np.zeros(1))
-        ub.append(np.zeros(1))
-    G = ca.vec(ca.vertcat(*blocks))
-    m_per = sum(b.size1() for b in blocks)
+    stage = _stage_function(model, kind, perspective, tau_regularization)
+    w = ca.SX.sym("w", nw)
+    pvec = ca.SX.sym("p", npar)
+    Fs, Gs = stage.map(n)(*_stage_args(model, lay, w, pvec))
+    m_per = stage.size1_out(1)
+    G = ca.vec(Gs)  # per step (dynamics, margins[, sum g - 1]): a banded KKT matrix
+    lb_m = np.zeros(len(NLP_MARGINS))
+    lb_m[NLP_MARGINS.index("mg_torque_min_nm")] = MG_MIN_BACKOFF_NM / MARGIN_SCALES["mg_torque_min_nm"]
+    lb = [np.zeros(1), lb_m] + ([np.zeros(1)] if lay.integers_are_variables else [])
+    ub = [np.zeros(1), np.full(len(NLP_MARGINS), np.inf)] + ([np.zeros(1)] if lay.integers_are_variables else [])
     lbg = np.tile(np.concatenate(lb), n)
     ubg = np.tile(np.concatenate(ub), n)
-    f = ca.sum2(fuel) / FUEL_SCALE
-    if tau_regularization:
-        # tau_eR has no effect while the engine is off: a tiny penalty removes that null space
-        f = f + tau_regularization * ca.sumsqr(tau)
-    nlp = {"x": w, "p": pvec, "f": f, "g": G}
+    nlp = {"x": w, "p": pvec, "f": ca.sum2(Fs), "g": G}
+    derivs = None
+    if compiled_derivatives:
+        derivs = build_stage_derivatives(stage, n, ng, nw, npar, m_per, lay.integers_are_variables,
+                                         lambda x, p: _stage_args(model, lay, x, p))
     discrete = [False] * (3 * n) + ([True] * (n * (1 + ng)) if lay.integers_are_variables else [])
     built = BuiltOCP(layout=lay, nlp=nlp, lbg=lbg, ubg=ubg, discrete=discrete,
-                     build_s=time.perf_counter() - t0, n_g=m_per * n)
+                     build_s=time.perf_counter() - t0, n_g=m_per * n, derivatives=derivs)
     _CACHE[key] = (model, built)
     return built
-
-
-def margin_rows(built: BuiltOCP) -> np.ndarray:
-    """Indices into ``g`` of the margin constraints, shape (n_margins, N)."""
-    lay = built.layout
-    m_per = 1 + len(MARGIN_NAMES) + (1 if lay.integers_are_variables else 0)
-    base = np.arange(lay.n) * m_per
-    return base[None, :] + 1 + np.arange(len(MARGIN_NAMES))[:, None]

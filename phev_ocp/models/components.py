@@ -6,7 +6,7 @@ Every equation of the paper lives in exactly one function here or in
 * 2-D engine fuel map and M/G electric-power map: ``bspline`` (cubic).  Their gradients are
   continuous, which IPOPT needs; the source data are smooth measured/scaled maps, so a cubic
   spline through the nodes does not ring.
-* 1-D limit curves (full load, drag, M/G torque limits) and battery OCV/R: ``linear``.  The limit
+* 1-D limit curves (full load, drag, M/G torque limits) and battery OCV/R: linear (``casadi.pw_lin``).  The limit
   curves have corners (the 918 Nm plateau, the 150 kW hyperbola) where a cubic spline would
   overshoot the data and promise torque that is not there; OCV has a steep knee below 10 % SoC.
   Linear interpolation is exact at the nodes and never exceeds the table.
@@ -25,8 +25,12 @@ RPM = np.pi / 30.0  # rad/s per rpm
 
 
 def _interp1(name: str, curve: Curve, xscale: float = 1.0, yscale: float = 1.0) -> ca.Function:
-    return ca.interpolant(name, "linear", [np.asarray(curve.x) * xscale],
-                          np.asarray(curve.y) * yscale)
+    # CasADi's piecewise-linear SX expression rather than a linear ``interpolant``: the same
+    # interpolation (to round-off), but inlined into the step's graph, so derivatives need no
+    # call into an interpolant per direction (the NLP's Hessian made ~120 such calls per step).
+    x = ca.SX.sym("x")
+    return ca.Function(name, [x], [ca.pw_lin(x, ca.DM(np.asarray(curve.x, float) * xscale),
+                                             ca.DM(np.asarray(curve.y, float) * yscale))])
 
 
 def _interp2(name: str, grid: Grid2D, xscale: float, yscale: float, zscale: float) -> ca.Function:

@@ -208,6 +208,8 @@ def bench_nlp(args) -> dict:
            "relaxed_build_s": rel.get("build_s"), "relaxed_solver_create_s": rel.get("solver_create_s"),
            "relaxed_solve_s": rel.get("solve_s"), "relaxed_iterations": rel.get("iter_count"),
            "relaxed_return_status": rel.get("return_status"),
+           "relaxed_s_per_iteration": (rel["solve_s"] / rel["iter_count"]) if rel.get("iter_count") else None,
+           "derivatives": rel.get("derivatives"),
            "relaxed_fuel_l": (rel.get("objective_fuel_g") * 1e-3 / dens) if rel.get("objective_fuel_g") is not None else None,
            "rounding_s": r.metadata.get("rounding_s"),
            "fixed_solver_create_s": fixed.get("solver_create_s"), "fixed_solve_s": fixed.get("solve_s"),

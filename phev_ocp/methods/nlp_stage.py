@@ -1,0 +1,193 @@
+"""One step ("stage") of the full-cycle NLP and its exact derivatives, compiled once.
+
+The NLP's objective and constraints are a sum / stack of identical stages: stage ``k`` reads the
+variables of step ``k`` and the SoC, engine status and gear weights of step ``k - 1`` (the EXT-BWD
+previous-state inputs).  Differentiating the whole SX graph of a 1060-step NLP made every Hessian
+evaluation run ~190 calls into interpolant-derivative Functions per step through CasADi's virtual
+machine (0.25 s per Hessian on hdudds).  Here the stage's gradient, Jacobian and Lagrangian
+Hessian are built once from the *same* model ``step`` expression, generated as C
+(:mod:`phev_ocp.codegen`), mapped over the horizon and scattered into the global sparse
+matrices by constant selection matrices.  IPOPT receives them through ``nlpsol``'s ``grad_f``,
+``jac_g`` and ``hess_lag`` options; the values are those CasADi's own AD would give (tested).
+
+Stage variables, in this order: previous step ``(soc, engine_on, gear_1..n)`` then current step
+``(soc, tau/TAU_SCALE, brake/TAU_SCALE, engine_on, gear_1..n)``.  For the ``fixed`` kind only the
+SoC, torque and brake entries are variables (engine and gears are parameters).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sps
+
+from .. import codegen
+
+@dataclass
+class StageDerivatives:
+    """Mapped, compiled stage functions and the scatter matrices of one (model, N, kind)."""
+
+    grad_f: ca.Function
+    jac_g: ca.Function
+    hess_lag: ca.Function
+    backend: str
+    stage_d1: ca.Function  # (y, zp, z, v, pm) -> (f, g, grad_f, jac_g nonzeros), one stage
+    stage_d2: ca.Function  # (y, zp, z, v, pm, sigma, lam) -> Hessian nonzeros, one stage
+
+
+def stage_variable_index(n: int, ng: int, integers_are_variables: bool) -> np.ndarray:
+    """Global index into ``w`` of every stage variable at every step, shape (n_stage_vars, N); -1
+    where the stage variable is not an NLP variable (the previous step of step 0)."""
+    k = np.arange(n)
+    prev_ok = k >= 1
+    rows = []
+    if integers_are_variables:
+        rows.append(np.where(prev_ok, k - 1, -1))                       # soc of step k-1
+        rows.append(np.where(prev_ok, 3 * n + k - 1, -1))               # engine_on of step k-1
+        for j in range(ng):
+            rows.append(np.where(prev_ok, 4 * n + (k - 1) * ng + j, -1))  # gear j of step k-1
+        rows += [k, n + k, 2 * n + k, 3 * n + k]
+        rows += [4 * n + k * ng + j for j in range(ng)]
+    else:
+        rows.append(np.where(prev_ok, k - 1, -1))
+        rows += [k, n + k, 2 * n + k]
+    return np.vstack(rows)
+
+
+def stage_variables(zp, z, integers_are_variables: bool):
+    """The stage-variable vector (see module doc) from the previous / current stage inputs."""
+    if integers_are_variables:
+        return ca.vertcat(zp, z)
+    return ca.vertcat(zp[0], z[0], z[1], z[2])
+
+
+def _scatter(idx_local: np.ndarray, glob: np.ndarray, n_local: int, n_glob: int, n: int) -> sps.csc_matrix:
+    """0/1 matrix summing stage contributions (column ``k * n_local + i``) into global entries."""
+    keep = glob >= 0
+    cols = (np.arange(n)[None, :] * n_local + idx_local[:, None])[keep]
+    return sps.csc_matrix((np.ones(cols.size), (glob[keep], cols)), shape=(n_glob, n * n_local))
+
+
+def build_stage_derivatives(stage_fun: ca.Function, n: int, ng: int, nw: int, n_p: int, m_per: int,
+                            integers_are_variables: bool, args_mx, compile_c: bool = True) -> StageDerivatives:
+    """Compile the stage derivatives of ``stage_fun`` and assemble the NLP's derivative Functions.
+
+    Parameters
+    ----------
+    stage_fun : casadi.Function
+        SX Function ``(zp, z, v, pm) -> (f, g)`` of one stage.
+    n, ng, nw, n_p, m_per : int
+        Steps, gears, NLP variables, NLP parameters, constraints per stage.
+    integers_are_variables : bool
+        False for the fixed-integer NLP.
+    args_mx : callable
+        ``args_mx(x, p) -> (Zp, Z, V, PM)``: the stage inputs of every step as MX matrices.
+    compile_c : bool
+        Generate and compile C (cached); without it, or without a compiler, the same stage
+        Functions run in CasADi's virtual machine.
+    """
+    zp = ca.SX.sym("zp", stage_fun.size1_in(0))
+    z = ca.SX.sym("z", stage_fun.size1_in(1))
+    v = ca.SX.sym("v", stage_fun.size1_in(2))
+    pm = ca.SX.sym("pm", stage_fun.size1_in(3))
+    sigma = ca.SX.sym("sigma")
+    lam = ca.SX.sym("lam", m_per)
+    f, g = stage_fun(zp, z, v, pm)
+    y = stage_variables(zp, z, integers_are_variables)
+    nv = y.size1()
+    # derivatives w.r.t. the stage-variable vector built from zp and z: substitute through a
+    # fresh symbol so that ca.jacobian sees a purely symbolic argument
+    ys = ca.SX.sym("y", nv)
+    zp_s, z_s = _split_back(ys, zp, z, integers_are_variables)
+    f_y, g_y = stage_fun(zp_s, z_s, v, pm)
+    grad = ca.gradient(f_y, ys)
+    jac = ca.jacobian(g_y, ys)
+    hess = ca.triu(ca.hessian(sigma * f_y + ca.dot(lam, g_y), ys)[0])
+    sp_j, sp_h = jac.sparsity(), hess.sparsity()
+
+    def nzs(ex):
+        return ca.vertcat(*ex.nonzeros()) if ex.nnz() else ca.SX(0, 1)
+
+    ins_y = [ys, zp, z, v, pm]
+    d1 = ca.Function("nlp_stage_d1", ins_y, [f_y, g_y, ca.densify(grad), nzs(jac)])
+    d2 = ca.Function("nlp_stage_d2", ins_y + [sigma, lam], [nzs(hess)])
+    del f, g, y
+    compiled = codegen.compiled_functions([d1, d2], "nlp_stage", "nlp") if compile_c else None
+    backend = "c" if compiled else "casadi-vm"
+    if compiled:
+        d1, d2 = compiled["nlp_stage_d1"], compiled["nlp_stage_d2"]
+    threads = 2
+    d1m = d1.map(n, "thread", threads)
+    d2m = d2.map(n, "thread", threads)
+
+    gidx = stage_variable_index(n, ng, integers_are_variables)  # (nv, n)
+    # gradient: entry i of stage k adds to w[gidx[i, k]]
+    A_grad = _scatter(np.arange(nv), gidx, nv, nw, n)
+    # Jacobian: stage k's rows are k*m_per + r; columns are global; no two stages share an entry
+    jr, jc = sp_j.get_triplet()
+    jr, jc = np.asarray(jr), np.asarray(jc)
+    J_rows = jr[:, None] + m_per * np.arange(n)[None, :]
+    J_cols = gidx[jc, :]
+    keep = J_cols >= 0
+    sp_J = ca.Sparsity.triplet(m_per * n, nw, J_rows[keep].tolist(), J_cols[keep].tolist())
+    # position of every kept contribution among sp_J's (column-major) nonzeros
+    lin = J_cols[keep] * (m_per * n) + J_rows[keep]
+    order_J = _nz_positions(sp_J, lin)
+    sel_J = (np.arange(n)[None, :] * jr.size + np.arange(jr.size)[:, None])[keep]
+    perm = np.empty(order_J.size, dtype=np.int64)
+    perm[order_J] = sel_J
+    # Hessian: (i, j) of stage k adds to (min, max) of the global pair; stages overlap in the
+    # previous-step block, hence a summing matrix
+    hr, hc = (np.asarray(a) for a in sp_h.get_triplet())
+    GI, GJ = gidx[hr, :], gidx[hc, :]
+    keep_h = (GI >= 0) & (GJ >= 0)
+    lo, hi = np.minimum(GI, GJ)[keep_h], np.maximum(GI, GJ)[keep_h]
+    pairs = np.unique(hi * nw + lo)
+    sp_H = ca.Sparsity.triplet(nw, nw, (pairs % nw).tolist(), (pairs // nw).tolist())
+    pos_H = _nz_positions(sp_H, hi * nw + lo)
+    src_H = (np.arange(n)[None, :] * hr.size + np.arange(hr.size)[:, None])[keep_h]
+    A_H = sps.csc_matrix((np.ones(src_H.size), (pos_H, src_H)), shape=(sp_H.nnz(), n * hr.size))
+
+    x = ca.MX.sym("x", nw)
+    p = ca.MX.sym("p", n_p)
+    Zp, Z, V, PM = args_mx(x, p)
+    Y = _stage_y_mx(Zp, Z, integers_are_variables)
+    F, G, GR, JV = d1m(Y, Zp, Z, V, PM)
+    f_tot = ca.sum2(F)
+    grad_f = ca.Function("nlp_grad_f", [x, p], [f_tot, ca.mtimes(ca.DM(A_grad), ca.vec(GR))],
+                         ["x", "p"], ["f", "grad_f_x"])
+    jv = ca.vec(JV)
+    jac_g = ca.Function("nlp_jac_g", [x, p], [ca.vec(G), ca.MX(sp_J, jv[perm.tolist()])],
+                        ["x", "p"], ["g", "jac_g_x"])
+    lam_f = ca.MX.sym("lam_f")
+    lam_g = ca.MX.sym("lam_g", m_per * n)
+    HV = d2m(Y, Zp, Z, V, PM, ca.repmat(lam_f, 1, n), ca.reshape(lam_g, m_per, n))
+    hess_lag = ca.Function("nlp_hess_l", [x, p, lam_f, lam_g],
+                           [ca.MX(sp_H, ca.mtimes(ca.DM(A_H), ca.vec(HV)))],
+                           ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+    return StageDerivatives(grad_f=grad_f, jac_g=jac_g, hess_lag=hess_lag, backend=backend,
+                            stage_d1=d1, stage_d2=d2)
+
+
+def _nz_positions(sp: ca.Sparsity, lin: np.ndarray) -> np.ndarray:
+    """Position among ``sp``'s nonzeros of each column-major linear index in ``lin``."""
+    r, c = (np.asarray(a) for a in sp.get_triplet())
+    keys = c * sp.size1() + r  # column-major order == CasADi's nonzero order
+    pos = np.searchsorted(keys, lin)
+    assert np.all(keys[pos] == lin)
+    return pos
+
+
+def _split_back(ys, zp, z, integers_are_variables):
+    if integers_are_variables:
+        return ys[:zp.size1()], ys[zp.size1():]
+    zp_s = ca.vertcat(ys[0], zp[1:])
+    z_s = ca.vertcat(ys[1], ys[2], ys[3], z[3:])
+    return zp_s, z_s
+
+
+def _stage_y_mx(Zp, Z, integers_are_variables):
+    if integers_are_variables:
+        return ca.vertcat(Zp, Z)
+    return ca.vertcat(Zp[0, :], Z[0, :], Z[1, :], Z[2, :])
