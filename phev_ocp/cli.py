@@ -7,6 +7,7 @@ silences it.
 from __future__ import annotations
 
 import argparse
+import os
 import json
 import sys
 import time
@@ -286,11 +287,16 @@ def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="phev-ocp", description=__doc__.splitlines()[0])
     ap.add_argument("--quiet", action="store_true", help="no progress output on stderr")
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    # ``--quiet`` is accepted before or after the command; SUPPRESS keeps the top-level value
+    # unless the sub-command's own flag is given
+    quiet = argparse.ArgumentParser(add_help=False)
+    quiet.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS,
+                       help="no progress output on stderr")
 
-    s = sub.add_parser("cycles", help="list the built-in driving cycles")
+    s = sub.add_parser("cycles", parents=[quiet], help="list the built-in driving cycles")
     s.set_defaults(func=cmd_cycles)
 
-    s = sub.add_parser("inspect", help="print a model's signature, size and parameters")
+    s = sub.add_parser("inspect", parents=[quiet], help="print a model's signature, size and parameters")
     s.add_argument("model", choices=["bwd", "ext-bwd"])
     s.add_argument("--params", help="vehicle parameter YAML (default: the built-in bus)")
     s.add_argument("--params-table", action="store_true", help="also print each parameter's source")
@@ -301,13 +307,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "engine_on_prev=0,tau_eR_nm=400,speed_kmh=40,accel_mps2=0.5'; keys: " + ", ".join(EVAL_KEYS))
     s.set_defaults(func=cmd_inspect)
 
-    s = sub.add_parser("demo", help="the main job on the built-in default problem")
+    s = sub.add_parser("demo", parents=[quiet], help="the main job on the built-in default problem")
     s.add_argument("--cycle", default="hdudds")
     s.add_argument("--out", default="out/demo")
     s.add_argument("--models-only", action="store_true", help="only evaluate the models along the cycle")
     s.set_defaults(func=cmd_demo)
 
-    s = sub.add_parser("solve", help="solve a problem YAML")
+    s = sub.add_parser("solve", parents=[quiet], help="solve a problem YAML")
     s.add_argument("problem", help="problems/NAME.yaml or a problem name")
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a problem key or solver.OPTION")
@@ -316,7 +322,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-plots", action="store_true")
     s.set_defaults(func=cmd_solve)
 
-    s = sub.add_parser("simulate", help="closed-loop simulation of a controller")
+    s = sub.add_parser("simulate", parents=[quiet], help="closed-loop simulation of a controller")
     s.add_argument("--strategy", required=True)
     s.add_argument("--model", default="ext-bwd", choices=["bwd", "ext-bwd"])
     s.add_argument("--cycle", default="hdudds")
@@ -327,7 +333,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_simulate)
 
     for name in ("reproduce", "bench"):
-        s = sub.add_parser(name, help=f"{name} a study (see docs/)")
+        s = sub.add_parser(name, parents=[quiet], help=f"{name} a study (see docs/)")
         s.add_argument("target")
         s.add_argument("--out", default=None, help="output folder (default: docs/results or out/bench)")
         s.add_argument("--fast", action="store_true", help="coarse grids (for a quick look)")
@@ -346,6 +352,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("phev-ocp: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader went away (``phev-ocp cycles | head``): not an error of ours; point stdout
+        # at devnull so the interpreter's final flush does not raise again
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

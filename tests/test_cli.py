@@ -17,6 +17,22 @@ def test_cycles_lists_builtins(capsys):
     assert "8.935" in out and "3.324" in out and "10.526" in out
 
 
+@pytest.mark.parametrize("argv", [["--quiet", "cycles"], ["cycles", "--quiet"]])
+def test_quiet_is_accepted_before_or_after_the_command(argv, capsys):
+    assert main(argv) == 0
+    assert "hdudds" in capsys.readouterr().out
+
+
+def test_a_closed_pipe_is_not_a_traceback():
+    # the reader closes before the child has imported anything, so its first write meets EPIPE
+    proc = subprocess.Popen([sys.executable, "-m", "phev_ocp.cli", "cycles"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    proc.stdout.close()
+    err = proc.stderr.read()
+    assert proc.wait() == 0
+    assert "Traceback" not in err
+
+
 def test_inspect_eval_prints_breakdown(capsys):
     rc = main(["inspect", "ext-bwd", "--eval",
                "soc=0.3,gear=8,gear_prev=9,engine_on=1,engine_on_prev=0,tau_eR_nm=300,speed_kmh=35,accel_mps2=0.4"])

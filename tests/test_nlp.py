@@ -153,6 +153,22 @@ def test_relaxed_converges_and_rounded_is_integer_feasible_and_compared_with_dp(
     assert dp.summary["fuel_l"] * 0.99 <= rounded.summary["fuel_l"] <= dp.summary["fuel_l"] * 1.03
 
 
+def test_costate_is_the_sensitivity_of_fuel_to_the_final_soc():
+    """The price of charge reported by the NLP (from IPOPT's multipliers of the SoC-defect rows)
+    equals the finite-difference change of the optimal fuel with SoC_f, for fixed integers."""
+    dp = solve(_problem("dp_fast"))
+    t = dp.trajectory
+    solver = SOLVERS.get("nlp-rounded").from_options({})
+    socf, dsoc = 0.2998, 2e-4
+    r = [solver.resolve_fixed(_problem("nlp_rounded", soc_final=s), t["gear"], t["engine_on"],
+                              t["engine_torque_ref_nm"]) for s in (socf - dsoc / 2, socf + dsoc / 2)]
+    assert all(x.status == "ok" for x in r), [x.message for x in r]
+    fd = (r[1].summary["fuel_kg"] - r[0].summary["fuel_kg"]) / dsoc
+    price = 0.5 * (r[0].trajectory["costate_kg_per_soc"][-1] + r[1].trajectory["costate_kg_per_soc"][-1])
+    assert fd > 0  # more charge at the end costs fuel
+    assert price == pytest.approx(fd, rel=0.05)
+
+
 def test_non_converging_ipopt_is_failed_never_ok():
     r = solve(_problem("ipopt_relaxed", **{"solver.ipopt": {"max_iter": 2}}))
     assert r.status == "failed"

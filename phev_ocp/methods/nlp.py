@@ -39,7 +39,7 @@ from ..errors import InputError
 from ..registry import SOLVERS
 from ..results import Result, controls_matrix, result_from_controls, rollout
 from .nlp_modes import ecms_warm_start, mode_table
-from .nlp_ocp import FUEL_SCALE, SOC_EQ_SCALE, TAU_SCALE, build_ocp
+from .nlp_ocp import FUEL_SCALE, SOC_EQ_SCALE, build_ocp
 from .nlp_sequence import soc_targeting_lambda
 from .nlp_rounding import round_modes
 
@@ -105,6 +105,18 @@ def soc_window(model, n: int) -> tuple[np.ndarray, np.ndarray]:
     margins, which the NLP enforces as variable bounds)."""
     b = model.params.battery
     return np.full(n, b.soc_min_fraction), np.full(n, b.soc_max_fraction)
+
+
+def costate_kg_per_soc(lam_g: np.ndarray, built) -> np.ndarray:
+    """The price of charge per step [kg of fuel per unit SoC] from IPOPT's multipliers.
+
+    Row 0 of every step's block is the defect ``(soc_next - soc) / SOC_EQ_SCALE`` and the
+    objective is in grams, so raising SoC at the end of step k by dSoC costs
+    ``-lam_g * FUEL_SCALE / SOC_EQ_SCALE * dSoC`` kg (IPOPT's Lagrangian is f + lam_g' g).
+    ``tests/test_nlp.py`` checks the sign and size against a finite difference of the optimum.
+    """
+    lam = np.asarray(lam_g, dtype=float).ravel()[0::built.n_g // built.layout.n]
+    return -lam * FUEL_SCALE / SOC_EQ_SCALE
 
 
 def _scalars(info: Mapping[str, Any]) -> dict:
@@ -229,8 +241,7 @@ class _NLPBase:
                 "derivatives": built.derivatives.backend if built.derivatives is not None else "casadi-ad",
                 **info}
         d = lay.split_w(np.asarray(sol["x"]))
-        # multipliers of the SoC-defect rows (row 0 of every step's block): the costate
-        d["lam_soc_defect"] = np.asarray(sol["lam_g"]).ravel()[0::built.n_g // n]
+        d["costate_kg_per_soc"] = costate_kg_per_soc(np.asarray(sol["lam_g"]), built)
         return m, inp, n, x0, table, d, meta
 
     def _fail_or_ok(self, meta):
@@ -263,6 +274,7 @@ class RelaxedNLP(_NLPBase):
         res.summary["fuel_l"] = bound_l
         res.summary["relaxed_fuel_l"] = bound_l
         res.trajectory["nlp_soc"] = np.append(x0[0], d["soc"][:-1])
+        res.trajectory["costate_kg_per_soc"] = d["costate_kg_per_soc"]
         return res
 
 
@@ -292,10 +304,7 @@ class RoundedNLP(_NLPBase):
         n = inp.n_steps
         t0 = time.perf_counter()
         if relaxed_ok:
-            # lam_g of the defect row (soc_next - soc)/SOC_EQ_SCALE in an objective in grams:
-            # -lam_g * FUEL_SCALE / SOC_EQ_SCALE is kg of fuel per unit of SoC (sign checked
-            # by finite differences, tests/test_nlp.py)
-            lam = np.clip(np.nan_to_num(-d["lam_soc_defect"] * FUEL_SCALE / SOC_EQ_SCALE), 0.0, None)
+            lam = np.clip(np.nan_to_num(d["costate_kg_per_soc"]), 0.0, None)
             source = "relaxed NLP multipliers"
         else:
             # the multipliers of a non-converged iterate are no costate; a constant price whose
@@ -306,41 +315,43 @@ class RoundedNLP(_NLPBase):
         gear, en, tau, info = soc_targeting_lambda(m, inp, soc_traj, lam, n, problem.soc_final, x0=x0)
         meta["rounding_s"] = time.perf_counter() - t0
         meta["rounding"] = {"method": "costate", "price_source": source, **_scalars(info)}
-        candidates = [("above", gear, en, tau)]
+        candidates = [({"sequence": "above"}, gear, en, tau)]
         other = info.get("other")
         if other:
-            candidates.append(("other", other["gear"], other["engine_on"], other["tau_eR_nm"]))
-        attempts = []
-        for label, g_, e_, t_ in candidates[: max(1, self.options["max_rounding_attempts"])]:
-            res2 = self.resolve_fixed(problem, g_, e_, t_, meta)
-            attempts.append({"sequence": label, "status": res2.status,
-                             "return_status": res2.metadata["fixed"]["return_status"]})
-            if res2.status == "ok":
-                break
-        res2.metadata["rounding_attempts"] = attempts
-        return res2
+            candidates.append(({"sequence": "other"}, other["gear"], other["engine_on"], other["tau_eR_nm"]))
+        return self._first_feasible(problem, candidates[: max(1, self.options["max_rounding_attempts"])], meta)
 
     def _weight_rounding(self, problem, table, d, meta) -> Result:
         """Sum-up / ratio rounding of the relaxed weights (dwell, mask)."""
         m = problem.model
+
         # If the rounded engine schedule cannot reach SoC_f, the fixed NLP is infeasible: bias
         # the engine weights towards "on" where the relaxation used the engine at all and retry.
+        def candidates():
+            for bias in (0.0, 0.15, 0.3, 0.5)[: self.options["max_rounding_attempts"]]:
+                t0 = time.perf_counter()
+                e_w = np.where(d["engine_on"] > 1e-3, np.minimum(1.0, d["engine_on"] + bias), 0.0)
+                gear, en = round_modes(d["gear_w"], e_w, table.valid, self.options["min_dwell_steps"],
+                                       self.options["engine_min_dwell_steps"], problem.gear_initial,
+                                       problem.engine_on_initial,
+                                       m.components.ratios if self.options["gear_rounding"] == "ratio" else None)
+                meta["rounding_s"] = time.perf_counter() - t0
+                yield {"engine_bias": bias}, gear, en, d["tau_eR_nm"]
+
+        return self._first_feasible(problem, candidates(), meta)
+
+    def _first_feasible(self, problem, candidates, meta) -> Result:
+        """The fixed-integer NLP of each candidate (label, gear, en, tau guess) in turn, until one
+        succeeds; the attempts are listed in the Result's metadata."""
         attempts = []
-        for bias in (0.0, 0.15, 0.3, 0.5)[: self.options["max_rounding_attempts"]]:
-            t0 = time.perf_counter()
-            e_w = np.where(d["engine_on"] > 1e-3, np.minimum(1.0, d["engine_on"] + bias), 0.0)
-            gear, en = round_modes(d["gear_w"], e_w, table.valid, self.options["min_dwell_steps"],
-                                   self.options["engine_min_dwell_steps"], problem.gear_initial,
-                                   problem.engine_on_initial,
-                                   m.components.ratios if self.options["gear_rounding"] == "ratio" else None)
-            meta["rounding_s"] = time.perf_counter() - t0
-            res2 = self.resolve_fixed(problem, gear, en, d["tau_eR_nm"], meta)
-            attempts.append({"engine_bias": bias, "status": res2.status,
-                             "return_status": res2.metadata["fixed"]["return_status"]})
-            if res2.status == "ok":
+        for label, gear, en, tau in candidates:
+            res = self.resolve_fixed(problem, gear, en, tau, meta)
+            attempts.append({**label, "status": res.status,
+                             "return_status": res.metadata["fixed"]["return_status"]})
+            if res.status == "ok":
                 break
-        res2.metadata["rounding_attempts"] = attempts
-        return res2
+        res.metadata["rounding_attempts"] = attempts
+        return res
 
     def resolve_fixed(self, problem, gear, en, tau_guess, meta=None) -> Result:
         """The NLP in tau_eR (and SoC, wheel brake) with gears and engine status fixed."""
@@ -381,6 +392,7 @@ class RoundedNLP(_NLPBase):
                                    status=status, message=msg, metadata=meta,
                                    soc_target=problem.soc_final)
         res.trajectory["nlp_soc"] = np.append(x0[0], dd["soc"][:-1])
+        res.trajectory["costate_kg_per_soc"] = costate_kg_per_soc(np.asarray(sol["lam_g"]), built)
         return res
 
 

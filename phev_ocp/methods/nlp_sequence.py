@@ -174,6 +174,17 @@ def _lam_vector(lam, n) -> np.ndarray:
     return lam
 
 
+def _table_and_price(model, inputs, soc_traj, lam_per_soc, n, table, allowed, x0, n_tau, threads, battery):
+    """The transition table (built unless given) and the validated price vector."""
+    if table is None:
+        table = transition_table(model, inputs, soc_traj, n, allowed=allowed, x0=x0, n_tau=n_tau,
+                                 threads=threads, battery=battery)
+    lam = _lam_vector(lam_per_soc, n)
+    if (lam < 0).any():
+        raise ValueError("lam_per_soc must be >= 0")
+    return table, lam
+
+
 def _group_index(table: TransitionTable, k, prev, cur) -> np.ndarray:
     """Row of group (k, prev, cur) for arrays of queries (every query must exist)."""
     S = table.n_modes
@@ -478,12 +489,8 @@ def costate_mode_sequence(model, inputs, soc_traj, lam_per_soc, n, *, allowed=No
         ``wall_s``).
     """
     t0 = time.perf_counter()
-    if table is None:
-        table = transition_table(model, inputs, soc_traj, n, allowed=allowed, x0=x0, n_tau=n_tau,
-                                 threads=threads, battery=battery)
-    lam = _lam_vector(lam_per_soc, n)
-    if (lam < 0).any():
-        raise ValueError("lam_per_soc must be >= 0")
+    table, lam = _table_and_price(model, inputs, soc_traj, lam_per_soc, n, table, allowed, x0, n_tau,
+                                  threads, battery)
     gear, en, tau, sinfo = table.solve(lam)
     info = {**_table_info(table), **sinfo, "tau_eR_nm": tau, "wall_s": time.perf_counter() - t0}
     return gear, en, info
@@ -553,12 +560,8 @@ def soc_targeting_lambda(model, inputs, soc_traj, lam_per_soc, n, soc_final, *, 
         raise ValueError("side must be above or closest")
     if x0 is None:
         raise ValueError("x0 is required (the re-simulation starts there)")
-    if table is None:
-        table = transition_table(model, inputs, soc_traj, n, allowed=allowed, x0=x0, n_tau=n_tau,
-                                 threads=threads, battery=battery)
-    base = _lam_vector(lam_per_soc, n)
-    if (base < 0).any():
-        raise ValueError("lam_per_soc must be >= 0")
+    table, base = _table_and_price(model, inputs, soc_traj, lam_per_soc, n, table, allowed, x0, n_tau,
+                                   threads, battery)
     if how == "auto":
         how = "offset" if not (base > 0).any() else "scale"
     x0 = np.asarray(x0, dtype=float).ravel()

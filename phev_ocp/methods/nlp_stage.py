@@ -32,8 +32,9 @@ class StageDerivatives:
     jac_g: ca.Function
     hess_lag: ca.Function
     backend: str
-    stage_d1: ca.Function  # (y, zp, z, v, pm) -> (f, g, grad_f, jac_g nonzeros), one stage
-    stage_d2: ca.Function  # (y, zp, z, v, pm, sigma, lam) -> Hessian nonzeros, one stage
+    stage_grad: ca.Function  # (y, zp, z, v, pm) -> (f, grad_f), one stage
+    stage_jac: ca.Function   # (y, zp, z, v, pm) -> (g, jac_g nonzeros), one stage
+    stage_hess: ca.Function  # (y, zp, z, v, pm, sigma, lam) -> Hessian nonzeros, one stage
 
 
 def stage_variable_index(n: int, ng: int, integers_are_variables: bool) -> np.ndarray:
@@ -110,16 +111,17 @@ def build_stage_derivatives(stage_fun: ca.Function, n: int, ng: int, nw: int, n_
         return ca.vertcat(*ex.nonzeros()) if ex.nnz() else ca.SX(0, 1)
 
     ins_y = [ys, zp, z, v, pm]
-    d1 = ca.Function("nlp_stage_d1", ins_y, [f_y, g_y, ca.densify(grad), nzs(jac)])
-    d2 = ca.Function("nlp_stage_d2", ins_y + [sigma, lam], [nzs(hess)])
+    # IPOPT asks for the gradient and the Jacobian separately: one Function each
+    d0 = ca.Function("nlp_stage_grad", ins_y, [f_y, ca.densify(grad)])
+    d1 = ca.Function("nlp_stage_jac", ins_y, [g_y, nzs(jac)])
+    d2 = ca.Function("nlp_stage_hess", ins_y + [sigma, lam], [nzs(hess)])
     del f, g, y
-    compiled = codegen.compiled_functions([d1, d2], "nlp_stage", "nlp") if compile_c else None
+    compiled = codegen.compiled_functions([d0, d1, d2], "nlp_stage", "nlp") if compile_c else None
     backend = "c" if compiled else "casadi-vm"
     if compiled:
-        d1, d2 = compiled["nlp_stage_d1"], compiled["nlp_stage_d2"]
+        d0, d1, d2 = (compiled[f.name()] for f in (d0, d1, d2))
     threads = 2
-    d1m = d1.map(n, "thread", threads)
-    d2m = d2.map(n, "thread", threads)
+    d0m, d1m, d2m = (d.map(n, "thread", threads) for d in (d0, d1, d2))
 
     gidx = stage_variable_index(n, ng, integers_are_variables)  # (nv, n)
     # gradient: entry i of stage k adds to w[gidx[i, k]]
@@ -153,9 +155,9 @@ def build_stage_derivatives(stage_fun: ca.Function, n: int, ng: int, nw: int, n_
     p = ca.MX.sym("p", n_p)
     Zp, Z, V, PM = args_mx(x, p)
     Y = _stage_y_mx(Zp, Z, integers_are_variables)
-    F, G, GR, JV = d1m(Y, Zp, Z, V, PM)
-    f_tot = ca.sum2(F)
-    grad_f = ca.Function("nlp_grad_f", [x, p], [f_tot, ca.mtimes(ca.DM(A_grad), ca.vec(GR))],
+    F, GR = d0m(Y, Zp, Z, V, PM)
+    G, JV = d1m(Y, Zp, Z, V, PM)
+    grad_f = ca.Function("nlp_grad_f", [x, p], [ca.sum2(F), ca.mtimes(ca.DM(A_grad), ca.vec(GR))],
                          ["x", "p"], ["f", "grad_f_x"])
     jv = ca.vec(JV)
     jac_g = ca.Function("nlp_jac_g", [x, p], [ca.vec(G), ca.MX(sp_J, jv[perm.tolist()])],
@@ -167,7 +169,7 @@ def build_stage_derivatives(stage_fun: ca.Function, n: int, ng: int, nw: int, n_
                            [ca.MX(sp_H, ca.mtimes(ca.DM(A_H), ca.vec(HV)))],
                            ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
     return StageDerivatives(grad_f=grad_f, jac_g=jac_g, hess_lag=hess_lag, backend=backend,
-                            stage_d1=d1, stage_d2=d2)
+                            stage_grad=d0, stage_jac=d1, stage_hess=d2)
 
 
 def _nz_positions(sp: ca.Sparsity, lin: np.ndarray) -> np.ndarray:
