@@ -16,6 +16,7 @@ SoC, torque and brake entries are variables (engine and gears are parameters).
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import casadi as ca
@@ -94,9 +95,7 @@ def build_stage_derivatives(stage_fun: ca.Function, n: int, ng: int, nw: int, n_
     pm = ca.SX.sym("pm", stage_fun.size1_in(3))
     sigma = ca.SX.sym("sigma")
     lam = ca.SX.sym("lam", m_per)
-    f, g = stage_fun(zp, z, v, pm)
-    y = stage_variables(zp, z, integers_are_variables)
-    nv = y.size1()
+    nv = stage_variables(zp, z, integers_are_variables).size1()
     # derivatives w.r.t. the stage-variable vector built from zp and z: substitute through a
     # fresh symbol so that ca.jacobian sees a purely symbolic argument
     ys = ca.SX.sym("y", nv)
@@ -115,12 +114,11 @@ def build_stage_derivatives(stage_fun: ca.Function, n: int, ng: int, nw: int, n_
     d0 = ca.Function("nlp_stage_grad", ins_y, [f_y, ca.densify(grad)])
     d1 = ca.Function("nlp_stage_jac", ins_y, [g_y, nzs(jac)])
     d2 = ca.Function("nlp_stage_hess", ins_y + [sigma, lam], [nzs(hess)])
-    del f, g, y
     compiled = codegen.compiled_functions([d0, d1, d2], "nlp_stage", "nlp") if compile_c else None
     backend = "c" if compiled else "casadi-vm"
     if compiled:
         d0, d1, d2 = (compiled[f.name()] for f in (d0, d1, d2))
-    threads = 2
+    threads = max(1, min(os.cpu_count() or 1, 8))
     d0m, d1m, d2m = (d.map(n, "thread", threads) for d in (d0, d1, d2))
 
     gidx = stage_variable_index(n, ng, integers_are_variables)  # (nv, n)
