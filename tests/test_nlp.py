@@ -237,3 +237,20 @@ def test_bonmin_agrees_with_dp_on_a_tiny_horizon(tmp_path):
 def test_bonmin_refuses_long_horizons_as_failed():
     r = solve(_problem("bonmin", 70))
     assert r.status == "failed" and "max_steps" in r.message
+
+
+def _presets():
+    from phev_ocp.errors import project_root
+
+    names = sorted(p.stem for p in (project_root() / "solvers").glob("*.yaml"))
+    assert len(names) >= 6
+    return names
+
+
+@pytest.mark.parametrize("preset", _presets())
+def test_every_solver_preset_loads_and_validates(preset):
+    from phev_ocp.problem import load_solver_preset
+
+    sp = load_solver_preset(preset)
+    solver = SOLVERS.get(sp.method).from_options(sp.options, sp.source)
+    assert hasattr(solver, "solve")
