@@ -180,11 +180,7 @@ def _tab_function(model) -> ca.Function:
     """
     from ..models.signature import MARGIN_NAMES
 
-    x = ca.SX.sym("x", model.nx)
-    u = ca.SX.sym("u", model.nu)
-    v = ca.SX.sym("v", 3)
-    p = ca.SX.sym("p", len(model.signature.p))
-    r = model.step(x=x, u=u, v=v, p=p)
+    x, u, v, p, r = model.symbolic_step()
     mg = r["margins"]
     idx = [i for i, n in enumerate(MARGIN_NAMES) if n not in BATTERY_MARGINS]
     sidx = [MARGIN_NAMES.index(n) for n in SPEED_MARGINS]
@@ -203,11 +199,7 @@ def _check_structure(model) -> None:
     key = ("dp_structure_ok",)
     if model._cache.get(key):
         return
-    x = ca.SX.sym("x", model.nx)
-    u = ca.SX.sym("u", model.nu)
-    v = ca.SX.sym("v", 3)
-    p = ca.SX.sym("p", len(model.signature.p))
-    r = model.step(x=x, u=u, v=v, p=p)
+    x, u, v, p, r = model.symbolic_step()
     mg = r["margins"]
     exprs = {"fuel_kg": r["fuel_kg"], "p_batt_w": r["p_batt_w"]}
     exprs.update({n: mg[i] for i, n in enumerate(MARGIN_NAMES) if n not in BATTERY_MARGINS})

@@ -103,6 +103,15 @@ class Model:
         res = f(x=_bcast(x, n), u=_bcast(u, n), v=_bcast(v, n), p=np.tile(p[:, None], (1, n)))
         return {k: np.asarray(val) for k, val in res.items()}
 
+    def symbolic_step(self) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, dict]:
+        """Fresh SX symbols ``x, u, v, p`` of the signature and ``step``'s named outputs at them,
+        for consumers that build Functions of the model's outputs (DP's tabulation, checks)."""
+        x = ca.SX.sym("x", self.nx)
+        u = ca.SX.sym("u", self.nu)
+        v = ca.SX.sym("v", len(self.signature.v))
+        p = ca.SX.sym("p", len(self.signature.p))
+        return x, u, v, p, self.step(x=x, u=u, v=v, p=p)
+
     def batch(self, n: int, parallelization: str = "serial") -> ca.Function:
         """``step`` mapped over ``n`` columns (cached)."""
         key = ("map", n, parallelization)
