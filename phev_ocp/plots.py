@@ -29,10 +29,22 @@ def _plt():
 
 
 def _save(fig, path: Path) -> Path:
-    """Atomic PNG write: temporary file in the same folder, then rename."""
+    """Lay out, write atomically (temporary file in the same folder, then rename), close."""
     from .results import atomic_write
 
-    return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    fig.tight_layout()
+    try:
+        return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    finally:
+        _plt().close(fig)
+
+
+def _time_axes(ax, ylabel: str, title: str) -> None:
+    """Labels and grid of a plot against time."""
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
 
 
 def _title(result) -> str:
@@ -92,24 +104,14 @@ def plot_result(result, out_dir, model=None) -> list[Path]:
         if isinstance(tgt, (int, float)):
             ax.axhline(tgt * 100.0, color="k", ls="--", lw=0.8, label="SoC target")
             ax.legend(loc="best")
-        ax.set_xlabel("time [s]")
-        ax.set_ylabel("SoC [%]")
-        ax.set_title(title)
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
+        _time_axes(ax, "SoC [%]", title)
         written.append(_save(fig, out / "soc.png"))
-        plt.close(fig)
 
     if "fuel_g" in tr:
         fig, ax = plt.subplots(figsize=(9, 3.6))
         ax.plot(t, np.cumsum(np.asarray(tr["fuel_g"], dtype=float)), lw=1.2, color="C3")
-        ax.set_xlabel("time [s]")
-        ax.set_ylabel("cumulative fuel [g]")
-        ax.set_title(title)
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
+        _time_axes(ax, "cumulative fuel [g]", title)
         written.append(_save(fig, out / "fuel.png"))
-        plt.close(fig)
 
     if "gear" in tr and "engine_on" in tr:
         fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 4.8), sharex=True,
@@ -127,9 +129,7 @@ def plot_result(result, out_dir, model=None) -> list[Path]:
         a2.set_yticks([0, 1])
         a2.set_xlabel("time [s]")
         a2.grid(alpha=0.3)
-        fig.tight_layout()
         written.append(_save(fig, out / "gear_engine.png"))
-        plt.close(fig)
 
     if "engine_speed_rpm" in tr and "engine_torque_nm" in tr:
         try:
@@ -155,7 +155,5 @@ def plot_result(result, out_dir, model=None) -> list[Path]:
         ax.set_title("BSFC [g/kWh] -- " + title, fontsize=9)
         ax.legend(loc="lower right", fontsize=8)
         ax.grid(alpha=0.3)
-        fig.tight_layout()
         written.append(_save(fig, out / "bsfc.png"))
-        plt.close(fig)
     return written
