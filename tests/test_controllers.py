@@ -219,18 +219,23 @@ def test_unknown_option_is_rejected(params):
 
 
 # ---- EXT without transients == BWD ---------------------------------------------------------
-def test_ext_without_transients_equals_bwd(tmp_path):
+@pytest.mark.parametrize("m_add_flag, scales", [
+    (0, ("rc_scale", "dyn_loss_scale")),
+    # with eq. 30 on, its engine part is the third transient scale
+    (1, ("rc_scale", "dyn_loss_scale", "engine_inertia_scale")),
+])
+def test_ext_without_transients_equals_bwd(tmp_path, m_add_flag, scales):
     from phev_ocp.cycles import load_cycle
     from phev_ocp.models.inputs import external_inputs
     from phev_ocp.simulate import simulate
 
-    prm = load_params(overrides={"transient.include_m_add_flag": 0})
+    prm = load_params(overrides={"transient.include_m_add_flag": m_add_flag})
     plant = build_model("bwd", prm)
     cyc = _short_cycle(tmp_path, 200)
     inputs = external_inputs(plant, load_cycle(cyc))
     x0 = plant.x_vector(0.3)
     r_bwd = simulate(RbEcms(params=prm, model=plant), plant, inputs, x0)
-    ext = RbEcmsExt(params=prm, options={"model_p": {"rc_scale": 0.0, "dyn_loss_scale": 0.0}})
+    ext = RbEcmsExt(params=prm, options={"model_p": {s: 0.0 for s in scales}})
     r_ext = simulate(ext, plant, inputs, x0)
     assert r_bwd.summary["n_engine_on"] > 0 and r_bwd.summary["n_gear_shifts"] > 3
     for col in ("gear", "engine_on"):

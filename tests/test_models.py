@@ -326,7 +326,9 @@ def test_round_trip_shift_never_saves_energy(ext, h, h2, engine_on):
     U = controls_matrix(ext, [150.0 * engine_on] * 3, [engine_on] * 3, [h2, h, h])
     trip = rollout(ext, _In(v), x0, U)
     p_free = ext.default_p()
-    p_free[1:] = 0.0  # rc_scale = dyn_loss_scale = 0: the same gears without transient losses
+    names = [q[0] for q in ext.signature.p]
+    for nm in ("rc_scale", "dyn_loss_scale"):  # the same gears without transient losses
+        p_free[names.index(nm)] = 0.0
     free = rollout(ext, _In(v), x0, U, p=p_free)
     assert trip["p_dyn_loss_w"].sum() > 0
     assert trip["fuel_kg"].sum() <= free["fuel_kg"].sum() + 1e-15  # r_c only removes engine torque

@@ -24,8 +24,10 @@ Options (preset keys)
 engine-on evaluation for fuel and engine limits (default true, see docs/nlp.md);
 ``tau_regularization``; ``min_dwell_steps`` and ``engine_min_dwell_steps`` (``nlp-rounded``);
 ``max_steps`` (``minlp``: refuse longer horizons with status failed);
-``relaxed_without_transients`` (EXT-BWD: solve the relaxation with the model parameters
-``rc_scale = dyn_loss_scale = 0``; the rounded re-solve and re-simulation keep the full model);
+``relaxed_without_transients`` (EXT-BWD, default true: solve the relaxation with the model
+parameters ``rc_scale = dyn_loss_scale = engine_inertia_scale = 0``, see docs/nlp.md "What the
+EXT-BWD relaxation bounds"; the integer recovery, the rounded re-solve and the re-simulation keep
+the full model);
 ``max_rounding_attempts`` (``nlp-rounded``, 1..4).
 """
 from __future__ import annotations
@@ -43,6 +45,9 @@ from .nlp_ocp import FUEL_SCALE, SOC_EQ_SCALE, build_ocp
 from .nlp_sequence import soc_targeting_lambda
 from .nlp_rounding import round_modes
 
+#: EXT-BWD's run-time scales of the transient terms (eqs 16, 18, 30), set to 0 in the relaxation
+#: with ``relaxed_without_transients``.
+TRANSIENT_SCALES = ("rc_scale", "dyn_loss_scale", "engine_inertia_scale")
 DEFAULT_IPOPT = {"print_level": 0, "sb": "yes", "max_iter": 3000, "tol": 1e-6, "mu_strategy": "monotone"}
 TAU_BACKOFF_NM = 1e-3
 TAU_UB_NM = 950.0  # the fuel map's torque range; the full-load margin is the real limit
@@ -65,7 +70,7 @@ _EXTRA = {
               "max_steps": (int, "a whole number >= 1")},
 }
 _DEFAULTS = {"ipopt": {}, "warm_start": "ecms", "dp_preset": "dp_fast", "perspective": True,
-             "tau_regularization": 0.0, "relaxed_without_transients": False, "min_dwell_steps": 3, "engine_min_dwell_steps": 3, "gear_rounding": "costate",
+             "tau_regularization": 0.0, "relaxed_without_transients": True, "min_dwell_steps": 3, "engine_min_dwell_steps": 3, "gear_rounding": "costate",
              "max_rounding_attempts": 4, "bonmin": {}, "max_steps": 60}
 
 
@@ -223,12 +228,14 @@ class _NLPBase:
                          table.gear_mask.astype(float))
         lbx[n - 1] = ubx[n - 1] = problem.soc_final
         pm = np.asarray(m.default_p(), dtype=float).ravel().copy()
-        if self.options["relaxed_without_transients"] and m.extended:
-            # EXT-BWD's transient terms (products of current and previous indicators, fmin/fmax
-            # kinks) keep IPOPT from converging on the relaxation (docs/nlp.md); this stage then
-            # only proposes modes: the fixed-integer re-solve and the re-simulation use the full model.
+        drop_transients = bool(self.options["relaxed_without_transients"] and m.extended and kind == "relaxed")
+        if drop_transients:
+            # EXT-BWD's transient terms evaluated at fractional indicators (products of current
+            # and previous indicators, fmin / fmax kinks) keep IPOPT from converging (docs/nlp.md).
+            # Their costs are losses the battery pays, so dropping them relaxes the problem; the
+            # integer recovery, the fixed-integer re-solve and the re-simulation use the full model.
             names = [q[0] for q in m.signature.p]
-            for nm in ("rc_scale", "dyn_loss_scale"):
+            for nm in TRANSIENT_SCALES:
                 pm[names.index(nm)] = 0.0
         p = lay.pack_p(inp.v, x0, pm)
         t0 = time.perf_counter()
@@ -239,7 +246,7 @@ class _NLPBase:
                 "iter_count": stats.get("iter_count"), "success": bool(stats.get("success")),
                 "objective_fuel_g": float(sol["f"]),
                 "derivatives": built.derivatives.backend if built.derivatives is not None else "casadi-ad",
-                **info}
+                "transients_dropped": drop_transients, **info}
         d = lay.split_w(np.asarray(sol["x"]))
         d["costate_kg_per_soc"] = costate_kg_per_soc(np.asarray(sol["lam_g"]), built)
         return m, inp, n, x0, table, d, meta

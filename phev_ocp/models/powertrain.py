@@ -194,7 +194,7 @@ def _step_expressions(c: Components, extended: bool, x, u, v, p):
     if extended:
         en_prev = x[1]
         gp = x[2:2 + n]
-        rc_scale, dyn_scale = p[1], p[2]
+        rc_scale, dyn_scale, inertia_scale = p[1], p[2], p[3]
         t = prm.transient
         gb = prm.gearbox
         omega_mg_prev = io * omega_w_prev * ca.dot(gp, h)
@@ -245,7 +245,8 @@ def _step_expressions(c: Components, extended: bool, x, u, v, p):
         # eq. 30, engine part: the engine's inertia loads the driveline only while it stays
         # connected in the same gear (a start or a shift is covered by the slip losses).
         m_add_on = float(t.include_m_add_flag)
-        p_eng_inertia = m_add_on * engine_stays * same_gear * 0.5 * i_e * (omega_mg ** 2 - omega_mg_prev ** 2) / td
+        p_eng_inertia = (m_add_on * inertia_scale * engine_stays * same_gear
+                         * 0.5 * i_e * (omega_mg ** 2 - omega_mg_prev ** 2) / td)
 
     # eq. 15-16: delivered engine torque and M/G torque balance
     tau_e = en * tau_eR * (1 - r_c)

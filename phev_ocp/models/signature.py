@@ -98,5 +98,5 @@ def make_signature(extended: bool, n_gears: int = N_GEARS) -> Signature:
     v = (("tau_w_nm", "N m"), ("omega_w_radps", "rad/s"), ("omega_w_prev_radps", "rad/s"))
     p = (("aux_power_w", "W", 0.0),)
     if extended:
-        p = p + (("rc_scale", "-", 1.0), ("dyn_loss_scale", "-", 1.0))
+        p = p + (("rc_scale", "-", 1.0), ("dyn_loss_scale", "-", 1.0), ("engine_inertia_scale", "-", 1.0))
     return Signature(x=x, u=u, v=v, p=p)
