@@ -153,6 +153,32 @@ def test_relaxed_converges_and_rounded_is_integer_feasible_and_compared_with_dp(
     assert dp.summary["fuel_l"] * 0.99 <= rounded.summary["fuel_l"] <= dp.summary["fuel_l"] * 1.03
 
 
+def test_ext_bwd_relaxation_drops_the_transients_converges_and_bounds_dp():
+    """EXT-BWD's default relaxation solves the model with its transient scales at 0 (docs/nlp.md):
+    it converges, lies below DP on the full model, and the rounded result uses the full model."""
+    n = 60
+    dp = solve(_problem("dp_paper", n=n, name="hdudds_ext_bwd", **{"solver.soc_levels": 1001}))
+    assert dp.status == "ok"
+    socf = dp.summary["soc_final"]
+    relaxed = solve(_problem("ipopt_relaxed", n=n, name="hdudds_ext_bwd", soc_final=socf))
+    assert relaxed.status == "ok", relaxed.message
+    assert relaxed.metadata["transients_dropped"] is True
+    assert relaxed.summary["fuel_l"] < dp.summary["fuel_l"]
+    rounded = solve(_problem("nlp_rounded", n=n, name="hdudds_ext_bwd", soc_final=socf))
+    assert rounded.status == "ok", rounded.message
+    assert rounded.metadata["relaxed"]["transients_dropped"] is True
+    assert rounded.metadata["rounding"]["price_source"] == "relaxed NLP multipliers"
+    # the reported fuel includes the transients: the model's own re-simulation with default p
+    pr = _problem("nlp_rounded", n=n, name="hdudds_ext_bwd")
+    t = rounded.trajectory
+    U = controls_matrix(pr.model, t["engine_torque_ref_nm"], t["engine_on"], t["gear"])
+    sim = rollout(pr.model, pr.inputs, pr.x0(), U)
+    assert sim["fuel_kg"].sum() == pytest.approx(rounded.summary["fuel_kg"], rel=1e-9)
+    assert dp.summary["fuel_l"] * 0.99 <= rounded.summary["fuel_l"] <= dp.summary["fuel_l"] * 1.03
+    # Bonmin's integers must be optimal for the model itself: it keeps the transients
+    assert solve(_problem("bonmin", n=4, name="hdudds_ext_bwd")).metadata["transients_dropped"] is False
+
+
 def test_costate_is_the_sensitivity_of_fuel_to_the_final_soc():
     """The price of charge reported by the NLP (from IPOPT's multipliers of the SoC-defect rows)
     equals the finite-difference change of the optimal fuel with SoC_f, for fixed integers."""
