@@ -25,7 +25,7 @@ SETTINGS = {
            "ipopt_wall_s": 30.0, "rounding_attempts": 2,
            "short_horizons": (15, 20, 30), "bonmin_time_s": 45.0},
     False: {"dp_preset": "dp_paper", "warm_dp_preset": "dp_fast", "short_dp_preset": "dp_fine",
-            "ipopt_wall_s": 300.0, "rounding_attempts": 2,
+            "ipopt_wall_s": 900.0, "rounding_attempts": 2,
             "short_horizons": (15, 20, 30, 60), "bonmin_time_s": 200.0},
 }
 
