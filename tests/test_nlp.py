@@ -163,6 +163,7 @@ def test_ext_bwd_relaxation_drops_the_transients_converges_and_bounds_dp():
     relaxed = solve(_problem("ipopt_relaxed", n=n, name="hdudds_ext_bwd", soc_final=socf))
     assert relaxed.status == "ok", relaxed.message
     assert relaxed.metadata["transients_dropped"] is True
+    assert "without its transient terms" in relaxed.message  # said, not only flagged
     assert relaxed.summary["fuel_l"] < dp.summary["fuel_l"]
     rounded = solve(_problem("nlp_rounded", n=n, name="hdudds_ext_bwd", soc_final=socf))
     assert rounded.status == "ok", rounded.message
