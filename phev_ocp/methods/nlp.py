@@ -38,6 +38,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..errors import InputError
+from ..models.signature import TRANSIENT_SCALES
 from ..registry import SOLVERS
 from ..results import Result, controls_matrix, result_from_controls, rollout
 from .nlp_modes import ecms_warm_start, mode_table
@@ -45,9 +46,6 @@ from .nlp_ocp import FUEL_SCALE, SOC_EQ_SCALE, build_ocp
 from .nlp_sequence import soc_targeting_lambda
 from .nlp_rounding import round_modes
 
-#: EXT-BWD's run-time scales of the transient terms (eqs 16, 18, 30), set to 0 in the relaxation
-#: with ``relaxed_without_transients``.
-TRANSIENT_SCALES = ("rc_scale", "dyn_loss_scale", "engine_inertia_scale")
 DEFAULT_IPOPT = {"print_level": 0, "sb": "yes", "max_iter": 3000, "tol": 1e-6, "mu_strategy": "monotone"}
 TAU_BACKOFF_NM = 1e-3
 TAU_UB_NM = 950.0  # the fuel map's torque range; the full-load margin is the real limit

@@ -88,6 +88,11 @@ def gear_names(n: int = N_GEARS) -> tuple[tuple[str, str], ...]:
     return tuple((f"gear_{j + 1}", "-") for j in range(n))
 
 
+#: EXT-BWD's run-time scales of its transient terms, in ``p`` order: r_c (eq. 16), the dynamic
+#: losses (eq. 18) and the engine part of eq. 30.  All 1 by default; all 0 makes EXT-BWD's cost BWD's.
+TRANSIENT_SCALES = ("rc_scale", "dyn_loss_scale", "engine_inertia_scale")
+
+
 def make_signature(extended: bool, n_gears: int = N_GEARS) -> Signature:
     """The signature of BWD (``extended=False``) or EXT-BWD (``extended=True``)."""
     x = (("soc", "-"),)
@@ -98,5 +103,5 @@ def make_signature(extended: bool, n_gears: int = N_GEARS) -> Signature:
     v = (("tau_w_nm", "N m"), ("omega_w_radps", "rad/s"), ("omega_w_prev_radps", "rad/s"))
     p = (("aux_power_w", "W", 0.0),)
     if extended:
-        p = p + (("rc_scale", "-", 1.0), ("dyn_loss_scale", "-", 1.0), ("engine_inertia_scale", "-", 1.0))
+        p = p + tuple((name, "-", 1.0) for name in TRANSIENT_SCALES)
     return Signature(x=x, u=u, v=v, p=p)
