@@ -31,7 +31,7 @@ import casadi as ca
 import numpy as np
 
 from ..models.signature import MARGIN_NAMES
-from .nlp_stage import StageDerivatives, build_stage_derivatives
+from .nlp_stage import StageDerivatives, build_stage_derivatives, map_lifted_stage
 
 TAU_SCALE = 1000.0  # N m per scaled unit of tau_eR
 SOC_EQ_SCALE = 1e-4  # SoC change in one step is ~1e-4: the defect is expressed in that unit
@@ -147,13 +147,23 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 _CACHE: dict = {}
 
 
-def _stage_function(model, kind: str, perspective: bool, tau_regularization: float) -> ca.Function:
+def _stage_function(model, kind: str, perspective: bool, tau_regularization: float,
+                    step=None) -> ca.Function:
     """SX Function ``(zp, z, v, pm) -> (f, g)`` of one step of the NLP (module doc).
 
     ``zp = (soc, engine_on, gear_1..n)`` of the previous step (for step 0: the initial state),
     ``z = (soc, tau / TAU_SCALE, brake / TAU_SCALE, engine_on, gear_1..n)`` of this step,
-    ``v`` the external inputs, ``pm`` the model parameters.
+    ``v`` the external inputs, ``pm`` the model parameters.  ``step(x, u, v, p)`` returns the
+    model's named outputs; by default it is ``model.step``.
     """
+    zp, z, vk, pm, f, g = _stage_expressions(model, kind, perspective, tau_regularization, step)
+    return ca.Function("nlp_stage", [zp, z, vk, pm], [f, g], ["zp", "z", "v", "pm"], ["f", "g"])
+
+
+def _stage_expressions(model, kind, perspective, tau_regularization, step=None):
+    if step is None:
+        def step(x, u, v, p):
+            return model.step(x=x, u=u, v=v, p=p)
     ng = model.n_gears
     integers_var = kind != "fixed"
     zp = ca.SX.sym("zp", 2 + ng)
@@ -165,12 +175,12 @@ def _stage_function(model, kind: str, perspective: bool, tau_regularization: flo
     X = ca.vertcat(soc_start, en_prev, g_prev) if model.extended else soc_start
     # wheel brake torque: the driveline sees tau_w + brake (module doc, "brakes")
     v = ca.vertcat(vk[0] + brk * TAU_SCALE, vk[1], vk[2])
-    res = model.step(x=X, u=ca.vertcat(tau * TAU_SCALE, en, g), v=v, p=pm)
+    res = step(X, ca.vertcat(tau * TAU_SCALE, en, g), v, pm)
     margins = res["margins"]
     fuel = res["fuel_kg"]
     if perspective and integers_var:
         # Same step, engine forced on: exact at en in {0, 1}, the perspective between (module doc)
-        res_on = model.step(x=X, u=ca.vertcat(tau * TAU_SCALE, 1, g), v=v, p=pm)
+        res_on = step(X, ca.vertcat(tau * TAU_SCALE, 1, g), v, pm)
         fuel = en * res_on["fuel_kg"]
         rows = []
         for i, name in enumerate(MARGIN_NAMES):
@@ -196,7 +206,7 @@ def _stage_function(model, kind: str, perspective: bool, tau_regularization: flo
     if tau_regularization:
         # tau_eR has no effect while the engine is off: a tiny penalty removes that null space
         f = f + tau_regularization * tau ** 2
-    return ca.Function("nlp_stage", [zp, z, vk, pm], [f, ca.vertcat(*blocks)], ["zp", "z", "v", "pm"], ["f", "g"])
+    return zp, z, vk, pm, f, ca.vertcat(*blocks)
 
 
 def _stage_args(model, lay: "OCPLayout", w, pvec):
@@ -272,8 +282,10 @@ def build_ocp(model, n: int, kind: str = "relaxed", perspective: bool = True,
     nlp = {"x": w, "p": pvec, "f": ca.sum2(Fs), "g": G}
     derivs = None
     if compiled_derivatives:
+        lifted = map_lifted_stage(model, lambda step: _stage_expressions(model, kind, perspective,
+                                                                          tau_regularization, step))
         derivs = build_stage_derivatives(stage, n, ng, nw, npar, m_per, lay.integers_are_variables,
-                                         lambda x, p: _stage_args(model, lay, x, p))
+                                         lambda x, p: _stage_args(model, lay, x, p), lifted=lifted)
     discrete = [False] * (3 * n) + ([True] * (n * (1 + ng)) if lay.integers_are_variables else [])
     built = BuiltOCP(layout=lay, nlp=nlp, lbg=lbg, ubg=ubg, discrete=discrete,
                      build_s=time.perf_counter() - t0, n_g=m_per * n, derivatives=derivs)

@@ -13,6 +13,17 @@ matrices by constant selection matrices.  IPOPT receives them through ``nlpsol``
 Stage variables, in this order: previous step ``(soc, engine_on, gear_1..n)`` then current step
 ``(soc, tau/TAU_SCALE, brake/TAU_SCALE, engine_on, gear_1..n)``.  For the ``fixed`` kind only the
 SoC, torque and brake entries are variables (engine and gears are parameters).
+
+Map lifting
+-----------
+The 2-D bspline maps are calls into interpolant Functions, and CasADi's AD differentiates a call
+once per seed direction: the stage's Hessian made ~67 interpolant calls.  :func:`map_lifted_stage`
+builds the same stage (the model's own :func:`~phev_ocp.models.powertrain.step_outputs`) with every
+interpolant ``phi`` replaced by its second-order Taylor polynomial around a symbolic point ``a0``,
+``phi0 + g.(a - a0) + (a - a0)' H (a - a0) / 2``.  Differentiating that polynomial is pure SX;
+substituting ``a0 = a(y)``, ``phi0 = phi(a0)``, ``g = grad phi(a0)``, ``H = hess phi(a0)`` afterwards
+gives exactly the value, gradient and Hessian of the original at every point (``a - a0 = 0``),
+with one value / gradient / Hessian evaluation per map.
 """
 from __future__ import annotations
 
@@ -24,6 +35,8 @@ import numpy as np
 import scipy.sparse as sps
 
 from .. import codegen
+from ..models.components import Components
+from ..models.powertrain import step_outputs
 
 @dataclass
 class StageDerivatives:
@@ -71,8 +84,68 @@ def _scatter(idx_local: np.ndarray, glob: np.ndarray, n_local: int, n_glob: int,
     return sps.csc_matrix((np.ones(cols.size), (glob[keep], cols)), shape=(n_glob, n * n_local))
 
 
+@dataclass
+class LiftedStage:
+    """The stage with its maps as Taylor polynomials (module doc, "Map lifting").
+
+    ``taylor(zp, z, v, pm, q) -> (f, g)`` is polynomial in the maps' arguments; ``point(zp, z, v,
+    pm) -> q`` gives the coefficients at which ``taylor`` equals the stage with its derivatives.
+    """
+
+    taylor: ca.Function
+    point: ca.Function
+
+
+class _TaylorMapComponents(Components):
+    """Components whose 2-D maps are Taylor polynomials in fresh coefficient symbols."""
+
+    def __init__(self, params):
+        super().__init__(params)
+        self.coefficients: list = []  # (symbols, definition) per map evaluation
+        self._coeff_fun = {}
+
+    def _coefficients_of(self, name: str) -> ca.Function:
+        if name not in self._coeff_fun:
+            raw = self.maps[name].raw
+            a = ca.SX.sym("a", 2)
+            phi = raw(a)
+            gr, hs = ca.gradient(phi, a), ca.hessian(phi, a)[0]
+            self._coeff_fun[name] = ca.Function(name + "_taylor_point", [a],
+                                                [ca.vertcat(a, phi, gr, hs[0, 0], hs[0, 1], hs[1, 1])])
+        return self._coeff_fun[name]
+
+    def _taylor(self, name, w, t):
+        a = self.maps[name].arguments(w, t)
+        q = ca.SX.sym(f"q_{name}_{len(self.coefficients)}", 8)
+        self.coefficients.append((q, self._coefficients_of(name)(a)))
+        d0, d1 = a[0] - q[0], a[1] - q[1]
+        return q[2] + q[3] * d0 + q[4] * d1 + 0.5 * (q[5] * d0 ** 2 + 2 * q[6] * d0 * d1 + q[7] * d1 ** 2)
+
+    def fuel_map(self, w, t):
+        return self._taylor("fuel_map", w, t)
+
+    def mg_electric_power(self, w, t):
+        return self._taylor("mg_electric_power", w, t)
+
+
+def map_lifted_stage(model, stage_expressions) -> LiftedStage:
+    """The stage of ``stage_expressions(step) -> (zp, z, v, pm, f, g)`` with its 2-D maps lifted
+    (module doc).  ``step(x, u, v, p)`` is handed the model's equations with Taylor maps."""
+    comp = _TaylorMapComponents(model.params)
+
+    def step(x, u, v, p):
+        return step_outputs(comp, model.extended, x, u, v, p)
+
+    zp, z, vk, pm, f, g = stage_expressions(step)
+    q = ca.vertcat(*[c[0] for c in comp.coefficients])
+    qdef = ca.vertcat(*[c[1] for c in comp.coefficients])
+    return LiftedStage(taylor=ca.Function("nlp_stage_taylor", [zp, z, vk, pm, q], [f, g]),
+                       point=ca.Function("nlp_stage_taylor_point", [zp, z, vk, pm], [qdef]))
+
+
 def build_stage_derivatives(stage_fun: ca.Function, n: int, ng: int, nw: int, n_p: int, m_per: int,
-                            integers_are_variables: bool, args_mx, compile_c: bool = True) -> StageDerivatives:
+                            integers_are_variables: bool, args_mx, compile_c: bool = True,
+                            lifted: LiftedStage | None = None) -> StageDerivatives:
     """Compile the stage derivatives of ``stage_fun`` and assemble the NLP's derivative Functions.
 
     Parameters
@@ -88,6 +161,9 @@ def build_stage_derivatives(stage_fun: ca.Function, n: int, ng: int, nw: int, n_
     compile_c : bool
         Generate and compile C (cached); without it, or without a compiler, the same stage
         Functions run in CasADi's virtual machine.
+    lifted : LiftedStage, optional
+        The same stage with lifted maps (:func:`map_lifted_stage`): the derivatives are taken of
+        it, with one evaluation per map instead of one per seed direction.
     """
     zp = ca.SX.sym("zp", stage_fun.size1_in(0))
     z = ca.SX.sym("z", stage_fun.size1_in(1))
@@ -100,10 +176,21 @@ def build_stage_derivatives(stage_fun: ca.Function, n: int, ng: int, nw: int, n_
     # fresh symbol so that ca.jacobian sees a purely symbolic argument
     ys = ca.SX.sym("y", nv)
     zp_s, z_s = _split_back(ys, zp, z, integers_are_variables)
-    f_y, g_y = stage_fun(zp_s, z_s, v, pm)
-    grad = ca.gradient(f_y, ys)
-    jac = ca.jacobian(g_y, ys)
-    hess = ca.triu(ca.hessian(sigma * f_y + ca.dot(lam, g_y), ys)[0])
+    if lifted is None:
+        f_y, g_y = stage_fun(zp_s, z_s, v, pm)
+        grad = ca.gradient(f_y, ys)
+        jac = ca.jacobian(g_y, ys)
+        hess = ca.triu(ca.hessian(sigma * f_y + ca.dot(lam, g_y), ys)[0])
+    else:
+        # differentiate the Taylor form with its coefficients held fixed, then put in the
+        # coefficients at the point itself: the same values and derivatives (module doc)
+        qs = ca.SX.sym("q", lifted.taylor.size1_in(4))
+        f_q, g_q = lifted.taylor(zp_s, z_s, v, pm, qs)
+        grad_q = ca.gradient(f_q, ys)
+        jac_q = ca.jacobian(g_q, ys)
+        hess_q = ca.triu(ca.hessian(sigma * f_q + ca.dot(lam, g_q), ys)[0])
+        q_at = lifted.point(zp_s, z_s, v, pm)
+        f_y, g_y, grad, jac, hess = ca.substitute([f_q, g_q, grad_q, jac_q, hess_q], [qs], [q_at])
     sp_j, sp_h = jac.sparsity(), hess.sparsity()
 
     def nzs(ex):

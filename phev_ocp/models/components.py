@@ -51,12 +51,34 @@ def _clamped_curve(name: str, curve: Curve, in_name: str, out_name: str) -> ca.F
     return ca.Function(name, [w], [raw(clamp(w, curve.x[0] * RPM, curve.x[-1] * RPM))], [in_name], [out_name])
 
 
-def _clamped_map(name: str, grid: Grid2D, zscale: float, in_names: list[str], out_name: str) -> ca.Function:
-    """A bspline 2-D map of (speed [rad/s], torque [N m]) with arguments clamped to the table."""
-    raw = _interp2(name + "_raw", grid, RPM, 1.0, zscale)
-    w, t = ca.SX.sym(in_names[0]), ca.SX.sym(in_names[1])
-    out = raw(ca.vertcat(clamp(w, grid.x[0] * RPM, grid.x[-1] * RPM), clamp(t, grid.y[0], grid.y[-1])))
-    return ca.Function(name, [w, t], [out], in_names, [out_name])
+@dataclass(frozen=True)
+class ClampedMap:
+    """A bspline 2-D map of (speed [rad/s], torque [N m]) whose arguments are clamped to its table.
+
+    ``function`` is the map as used by the model; ``raw`` is the bare interpolant of the clamped
+    argument vector and :meth:`arguments` the clamp, so that a consumer can treat the interpolant
+    as one opaque node (the NLP's Hessian does, see :mod:`phev_ocp.methods.nlp_stage`).
+    """
+
+    name: str
+    grid: Grid2D
+    raw: ca.Function
+    in_names: tuple
+    out_name: str
+
+    def arguments(self, w, t):
+        """The interpolant's argument: ``(w, t)`` clamped to the table (a 2-vector)."""
+        g = self.grid
+        return ca.vertcat(clamp(w, g.x[0] * RPM, g.x[-1] * RPM), clamp(t, g.y[0], g.y[-1]))
+
+    @cached_property
+    def function(self) -> ca.Function:
+        w, t = ca.SX.sym(self.in_names[0]), ca.SX.sym(self.in_names[1])
+        return ca.Function(self.name, [w, t], [self.raw(self.arguments(w, t))], list(self.in_names), [self.out_name])
+
+
+def _clamped_map(name: str, grid: Grid2D, zscale: float, in_names: list[str], out_name: str) -> ClampedMap:
+    return ClampedMap(name, grid, _interp2(name + "_raw", grid, RPM, 1.0, zscale), tuple(in_names), out_name)
 
 
 @dataclass
@@ -111,11 +133,23 @@ class Components:
         return self.i_mg3 * upstream ** 2 + self.params.inertias.mainshaft_kgm2
 
     # ---- maps --------------------------------------------------------------------------
+    MAP_NAMES = ("fuel_map", "mg_electric_power")
+
+    @cached_property
+    def maps(self) -> dict[str, ClampedMap]:
+        """The 2-D maps by name (``MAP_NAMES``); ``fuel_map`` and ``mg_electric_power`` are their
+        ``function``."""
+        return {
+            "fuel_map": _clamped_map("fuel_map", self.params.engine.fuel_map_g_per_h, 1e-3 / 3600.0,
+                                     ["omega_e_radps", "tau_e_nm"], "fuel_kg_per_s"),
+            "mg_electric_power": _clamped_map("mg_electric_power", self.params.mg.electric_power_kw, 1e3,
+                                              ["omega_mg_radps", "tau_mg_nm"], "p_el_w"),
+        }
+
     @cached_property
     def fuel_map(self) -> ca.Function:
         """Fuel mass flow [kg/s] of (omega_e [rad/s], tau_e [N m]); eq. 4 as a flow map."""
-        return _clamped_map("fuel_map", self.params.engine.fuel_map_g_per_h, 1e-3 / 3600.0,
-                            ["omega_e_radps", "tau_e_nm"], "fuel_kg_per_s")
+        return self.maps["fuel_map"].function
 
     @cached_property
     def engine_max_torque(self) -> ca.Function:
@@ -141,8 +175,7 @@ class Components:
     @cached_property
     def mg_electric_power(self) -> ca.Function:
         """Electric power [W] at the inverter DC side of (omega, tau); replaces eta^k_b of eq. 7."""
-        return _clamped_map("mg_electric_power", self.params.mg.electric_power_kw, 1e3,
-                            ["omega_mg_radps", "tau_mg_nm"], "p_el_w")
+        return self.maps["mg_electric_power"].function
 
     # ---- battery (eq. 6) -----------------------------------------------------------------
     @cached_property

@@ -159,12 +159,23 @@ def build_model(kind: str = "ext-bwd", params: VehicleParamSet | None = None) ->
     u = ca.SX.sym("u", len(sig.u))
     v = ca.SX.sym("v", len(sig.v))
     p = ca.SX.sym("p", len(sig.p))
-    out, margins = _step_expressions(comp, extended, x, u, v, p)
+    out = step_outputs(comp, extended, x, u, v, p)
     names_out = ["x_next", "margins"] + list(OUTPUT_NAMES)
-    step = ca.Function("step_" + kind.replace("-", "_"), [x, u, v, p],
-                       [out["x_next"], ca.vertcat(*margins)] + [out[n] for n in OUTPUT_NAMES],
+    step = ca.Function("step_" + kind.replace("-", "_"), [x, u, v, p], [out[n] for n in names_out],
                        ["x", "u", "v", "p"], names_out)
     return Model(name=kind, params=params, signature=sig, step=step, components=comp, extended=extended)
+
+
+def step_outputs(c: Components, extended: bool, x, u, v, p) -> dict:
+    """The expressions of ``step``'s named outputs (``x_next``, ``margins`` and ``OUTPUT_NAMES``)
+    at the SX expressions ``x, u, v, p``, built from the components ``c``.
+
+    ``build_model`` makes ``step`` from this.  A consumer that needs the same equations with a
+    different representation of a map (the NLP's Hessian, :mod:`phev_ocp.methods.nlp_stage`)
+    calls it with its own ``Components``; the equations are still only those below.
+    """
+    out, margins = _step_expressions(c, extended, x, u, v, p)
+    return {**out, "margins": ca.vertcat(*margins)}
 
 
 def _step_expressions(c: Components, extended: bool, x, u, v, p):
