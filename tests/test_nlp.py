@@ -104,8 +104,15 @@ def test_compiled_stage_derivatives_equal_casadi_ad_of_the_whole_nlp(name, kind,
     en = rng.uniform(0.2, 0.8, n)
     gw = rng.dirichlet(np.ones(m.n_gears), n).T
     x0 = m.x_vector(0.3, 1, 4) if m.extended else np.array([0.3])
-    v = np.tile(np.array([[900.0], [30.0], [29.0]]), (1, n))
+    # steps alternate between a point inside the maps' tables and points whose map arguments are
+    # clamped (hard braking at speed, high torque at crawl): the lifted maps of nlp_stage must
+    # match the model on both sides of the clamps
+    v = np.tile(np.array([[900.0, -6000.0, 4000.0], [30.0, 95.0, 1.5], [29.0, 94.0, 1.4]]), (1, n))[:, :n]
     p = lay.pack_p(v, x0, m.default_p(), *(() if kind != "fixed" else (en, gw)))
+    out = m.evaluate(m.x_vector(0.3), m.u_vector(0.0, 0.0, 1), v[:, 1])  # the braking step, gear 1
+    om, tq = out["omega_mg_radps"].item(), out["tau_mg_nm"].item()
+    clamped = np.asarray(ca.DM(m.components.maps["mg_electric_power"].arguments(om, tq))).ravel()
+    assert not np.allclose(clamped, [om, tq])  # this step does exercise a clamp
     lam_g = rng.normal(size=nlp["g"].size1())
     lag = 0.7 * nlp["f"] + ca.dot(ca.SX(lam_g), nlp["g"])
     ref = ca.Function("ref", [nlp["x"], nlp["p"]],
