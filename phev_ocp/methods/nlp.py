@@ -244,6 +244,9 @@ class _NLPBase:
                 "iter_count": stats.get("iter_count"), "success": bool(stats.get("success")),
                 "objective_fuel_g": float(sol["f"]),
                 "derivatives": built.derivatives.backend if built.derivatives is not None else "casadi-ad",
+                # wall time in each NLP function; the rest of solve_s is IPOPT itself (mostly MUMPS)
+                "function_wall_s": {k[len("t_wall_"):]: float(v) for k, v in stats.items()
+                                    if k.startswith("t_wall_") and k != "t_wall_total"},
                 "transients_dropped": drop_transients, **info}
         d = lay.split_w(np.asarray(sol["x"]))
         d["costate_kg_per_soc"] = costate_kg_per_soc(np.asarray(sol["lam_g"]), built)

@@ -27,6 +27,7 @@ with one value / gradient / Hessian evaluation per map.
 """
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass
 
@@ -97,12 +98,16 @@ class LiftedStage:
 
 
 class _TaylorMapComponents(Components):
-    """Components whose 2-D maps are Taylor polynomials in fresh coefficient symbols."""
+    """Components whose 2-D maps (every name of ``MAP_NAMES``) are Taylor polynomials in fresh
+    coefficient symbols."""
 
     def __init__(self, params):
         super().__init__(params)
         self.coefficients: list = []  # (symbols, definition) per map evaluation
         self._coeff_fun = {}
+        for name in self.MAP_NAMES:
+            # an instance attribute shadows the base class's cached Function of that name
+            self.__dict__[name] = functools.partial(self._taylor, name)
 
     def _coefficients_of(self, name: str) -> ca.Function:
         if name not in self._coeff_fun:
@@ -120,12 +125,6 @@ class _TaylorMapComponents(Components):
         self.coefficients.append((q, self._coefficients_of(name)(a)))
         d0, d1 = a[0] - q[0], a[1] - q[1]
         return q[2] + q[3] * d0 + q[4] * d1 + 0.5 * (q[5] * d0 ** 2 + 2 * q[6] * d0 * d1 + q[7] * d1 ** 2)
-
-    def fuel_map(self, w, t):
-        return self._taylor("fuel_map", w, t)
-
-    def mg_electric_power(self, w, t):
-        return self._taylor("mg_electric_power", w, t)
 
 
 def map_lifted_stage(model, stage_expressions) -> LiftedStage:

@@ -223,6 +223,9 @@ def bench_nlp(args) -> dict:
            "relaxed_return_status": rel.get("return_status"),
            "relaxed_s_per_iteration": (rel["solve_s"] / rel["iter_count"]) if rel.get("iter_count") else None,
            "derivatives": rel.get("derivatives"),
+           "relaxed_function_wall_s": rel.get("function_wall_s"),
+           "relaxed_ipopt_internal_s": ((rel["solve_s"] - sum(rel["function_wall_s"].values()))
+                                        if rel.get("function_wall_s") else None),
            "relaxed_fuel_l": (rel.get("objective_fuel_g") * 1e-3 / dens) if rel.get("objective_fuel_g") is not None else None,
            "rounding_s": r.metadata.get("rounding_s"),
            "fixed_solver_create_s": fixed.get("solver_create_s"), "fixed_solve_s": fixed.get("solve_s"),
