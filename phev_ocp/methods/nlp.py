@@ -39,6 +39,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..models.signature import TRANSIENT_SCALES
+from ..progress import native_output_to_stderr
 from ..registry import SOLVERS
 from ..results import Result, controls_matrix, result_from_controls, rollout
 from .nlp_modes import ecms_warm_start, mode_table
@@ -237,7 +238,8 @@ class _NLPBase:
                 pm[names.index(nm)] = 0.0
         p = lay.pack_p(inp.v, x0, pm)
         t0 = time.perf_counter()
-        sol = solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg)
+        with native_output_to_stderr():
+            sol = solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg)
         stats = solver.stats()
         meta = {"build_s": built.build_s, "solver_create_s": t_create,
                 "solve_s": time.perf_counter() - t0, "return_status": stats.get("return_status"),
@@ -388,7 +390,8 @@ class RoundedNLP(_NLPBase):
         lbx[n - 1] = ubx[n - 1] = problem.soc_final
         p = lay.pack_p(inp.v, x0, m.default_p(), en, G)
         t0 = time.perf_counter()
-        sol = solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg)
+        with native_output_to_stderr():
+            sol = solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg)
         st = solver.stats()
         fixed = {"solve_s": time.perf_counter() - t0, "solver_create_s": t_create,
                  "return_status": st.get("return_status"), "iter_count": st.get("iter_count"),
