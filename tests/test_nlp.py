@@ -288,3 +288,21 @@ def test_every_solver_preset_loads_and_validates(preset):
     sp = load_solver_preset(preset)
     solver = SOLVERS.get(sp.method).from_options(sp.options, sp.source)
     assert hasattr(solver, "solve")
+
+
+@pytest.mark.parametrize("quiet", [False, True])
+def test_ipopt_iterations_are_counted_on_stderr_unless_quiet(quiet, capsys):
+    from phev_ocp import progress
+
+    was = progress.is_quiet()
+    progress.set_quiet(quiet)
+    try:
+        r = solve(_problem("ipopt_relaxed", 40))
+    finally:
+        progress.set_quiet(was)
+    out, err = capsys.readouterr()
+    assert r.metadata["iter_count"] > 0
+    assert out == ""
+    assert ("nlp-relaxed ipopt (relaxed, 40 steps)" in err) == (not quiet)
+    if quiet:
+        assert err == ""

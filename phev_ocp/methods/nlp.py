@@ -238,7 +238,7 @@ class _NLPBase:
                 pm[names.index(nm)] = 0.0
         p = lay.pack_p(inp.v, x0, pm)
         t0 = time.perf_counter()
-        with native_output_to_stderr():
+        with native_output_to_stderr(), built.progress(f"{self.method} {plugin} ({kind}, {n} steps)"):
             sol = solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg)
         stats = solver.stats()
         meta = {"build_s": built.build_s, "solver_create_s": t_create,
@@ -390,7 +390,7 @@ class RoundedNLP(_NLPBase):
         lbx[n - 1] = ubx[n - 1] = problem.soc_final
         p = lay.pack_p(inp.v, x0, m.default_p(), en, G)
         t0 = time.perf_counter()
-        with native_output_to_stderr():
+        with native_output_to_stderr(), built.progress(f"{self.method} ipopt (fixed integers, {n} steps)"):
             sol = solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg)
         st = solver.stats()
         fixed = {"solve_s": time.perf_counter() - t0, "solver_create_s": t_create,

@@ -25,12 +25,14 @@ so are the margins of ``BOUND_MARGINS`` (the SoC window on ``soc``, ``tau_eR >= 
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
 
 from ..models.signature import MARGIN_NAMES
+from ..progress import progress
 from .nlp_stage import StageDerivatives, build_stage_derivatives, map_lifted_stage
 
 TAU_SCALE = 1000.0  # N m per scaled unit of tau_eR
@@ -116,6 +118,23 @@ class BuiltOCP:
     n_g: int
     derivatives: StageDerivatives | None = None
     _solvers: dict = field(default_factory=dict, repr=False)
+    _iterations: "_IterationProgress | None" = field(default=None, repr=False)
+
+    @contextmanager
+    def progress(self, desc: str):
+        """Count the IPOPT iterations of the solves inside this block on stderr (silenced by
+        ``--quiet``), with the fuel objective and the largest constraint violation.  There is no
+        total: IPOPT stops when it converges, not at ``max_iter``.  (Bonmin has no iteration
+        callback; its counter only shows the elapsed time.)"""
+        bar = progress(desc=desc, unit="it")
+        if self._iterations is not None:
+            self._iterations.bar = bar
+        try:
+            yield
+        finally:
+            if self._iterations is not None:
+                self._iterations.bar = None
+            bar.close()
 
     def solver(self, plugin: str, opts: dict) -> tuple[ca.Function, float]:
         """An ``nlpsol`` for this NLP (cached by options); returns (solver, creation seconds)."""
@@ -128,10 +147,55 @@ class BuiltOCP:
             if self.derivatives is not None:
                 full.update(grad_f=self.derivatives.grad_f, jac_g=self.derivatives.jac_g,
                             hess_lag=self.derivatives.hess_lag)
+            if plugin == "ipopt":
+                if self._iterations is None:
+                    self._iterations = _IterationProgress(self.lbg, self.ubg)
+                full["iteration_callback"] = self._iterations
             self._solvers[key] = (ca.nlpsol(f"ocp_{self.layout.kind}_{plugin}", plugin, self.nlp, full),
                                   time.perf_counter() - t0)
             return self._solvers[key][0], self._solvers[key][1]
         return self._solvers[key][0], 0.0
+
+
+class _IterationProgress(ca.Callback):
+    """IPOPT's iteration callback: advances ``bar`` (when set) once per iteration.  It reads only
+    the objective and the constraint values (the other inputs are declared empty, so CasADi
+    copies nothing else)."""
+
+    def __init__(self, lbg: np.ndarray, ubg: np.ndarray):
+        ca.Callback.__init__(self)
+        self._lbg, self._ubg = np.asarray(lbg, float), np.asarray(ubg, float)
+        self.bar = None
+        self.construct("nlp_iteration_progress", {})
+
+    def get_n_in(self):
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self):
+        return 1
+
+    def get_name_in(self, i):
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i):
+        return "ret"
+
+    def get_sparsity_in(self, i):
+        name = ca.nlpsol_out(i)
+        if name == "f":
+            return ca.Sparsity.scalar()
+        if name == "g":
+            return ca.Sparsity.dense(self._lbg.size)
+        return ca.Sparsity(0, 0)
+
+    def eval(self, arg):
+        if self.bar is not None:
+            g = np.asarray(arg[ca.nlpsol_out().index("g")]).ravel()
+            viol = max(float(np.max(self._lbg - g, initial=0.0)), float(np.max(g - self._ubg, initial=0.0)))
+            self.bar.set_postfix_str(f"f {float(arg[ca.nlpsol_out().index('f')]):.2f} g, "
+                                     f"violation {viol:.1e}", refresh=False)
+            self.bar.update(1)
+        return [0]
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
