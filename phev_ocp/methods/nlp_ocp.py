@@ -165,6 +165,7 @@ class _IterationProgress(ca.Callback):
     def __init__(self, lbg: np.ndarray, ubg: np.ndarray):
         ca.Callback.__init__(self)
         self._lbg, self._ubg = np.asarray(lbg, float), np.asarray(ubg, float)
+        self._i_f, self._i_g = ca.nlpsol_out().index("f"), ca.nlpsol_out().index("g")
         self.bar = None
         self.construct("nlp_iteration_progress", {})
 
@@ -190,10 +191,9 @@ class _IterationProgress(ca.Callback):
 
     def eval(self, arg):
         if self.bar is not None:
-            g = np.asarray(arg[ca.nlpsol_out().index("g")]).ravel()
+            g = np.asarray(arg[self._i_g]).ravel()
             viol = max(float(np.max(self._lbg - g, initial=0.0)), float(np.max(g - self._ubg, initial=0.0)))
-            self.bar.set_postfix_str(f"f {float(arg[ca.nlpsol_out().index('f')]):.2f} g, "
-                                     f"violation {viol:.1e}", refresh=False)
+            self.bar.set_postfix_str(f"f {float(arg[self._i_f]):.2f} g, violation {viol:.1e}", refresh=False)
             self.bar.update(1)
         return [0]
 
@@ -211,20 +211,21 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 _CACHE: dict = {}
 
 
-def _stage_function(model, kind: str, perspective: bool, tau_regularization: float,
-                    step=None) -> ca.Function:
+def _stage_function(model, kind: str, perspective: bool, tau_regularization: float) -> ca.Function:
     """SX Function ``(zp, z, v, pm) -> (f, g)`` of one step of the NLP (module doc).
 
     ``zp = (soc, engine_on, gear_1..n)`` of the previous step (for step 0: the initial state),
     ``z = (soc, tau / TAU_SCALE, brake / TAU_SCALE, engine_on, gear_1..n)`` of this step,
-    ``v`` the external inputs, ``pm`` the model parameters.  ``step(x, u, v, p)`` returns the
-    model's named outputs; by default it is ``model.step``.
+    ``v`` the external inputs, ``pm`` the model parameters.
     """
-    zp, z, vk, pm, f, g = _stage_expressions(model, kind, perspective, tau_regularization, step)
+    zp, z, vk, pm, f, g = _stage_expressions(model, kind, perspective, tau_regularization)
     return ca.Function("nlp_stage", [zp, z, vk, pm], [f, g], ["zp", "z", "v", "pm"], ["f", "g"])
 
 
 def _stage_expressions(model, kind, perspective, tau_regularization, step=None):
+    """Symbols ``zp, z, v, pm`` and the stage's ``f, g`` at them (:func:`_stage_function`).
+    ``step(x, u, v, p)`` returns the model's named outputs; by default it is ``model.step``
+    (:func:`.nlp_stage.map_lifted_stage` passes the same equations with lifted maps)."""
     if step is None:
         def step(x, u, v, p):
             return model.step(x=x, u=u, v=v, p=p)
