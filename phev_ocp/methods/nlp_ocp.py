@@ -127,7 +127,7 @@ class BuiltOCP:
         total: IPOPT stops when it converges, not at ``max_iter``.  (Bonmin has no iteration
         callback; its counter only shows the elapsed time.)"""
         bar = progress(desc=desc, unit="it")
-        if self._iterations is not None:
+        if self._iterations is not None and not bar.disable:  # quiet: skip the per-iteration work
             self._iterations.bar = bar
         try:
             yield
