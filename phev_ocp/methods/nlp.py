@@ -279,8 +279,8 @@ class RelaxedNLP(_NLPBase):
         # A fractional point is not a drivable sequence: the model's margins at fractional
         # indicators are reported, but the status is IPOPT's.
         if meta["transients_dropped"] and status == "ok":
-            msg = ("EXT-BWD relaxation without its transient terms (rc_scale = dyn_loss_scale = "
-                   "engine_inertia_scale = 0): a weaker lower bound, docs/nlp.md")
+            msg = (f"EXT-BWD relaxation without its transient terms ({' = '.join(TRANSIENT_SCALES)} = 0): "
+                   "a weaker lower bound, docs/nlp.md")
         res.status, res.message = status, msg
         bound_l = meta["objective_fuel_g"] * 1e-3 / m.params.engine.fuel_density_kg_per_l
         res.summary["resimulated_fuel_l"] = res.summary["fuel_l"]
