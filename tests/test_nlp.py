@@ -28,6 +28,8 @@ def test_bad_options_raise_input_error_naming_them():
         cls.from_options({"min_dwell_steps": 0}, "x.yaml")
     with pytest.raises(InputError, match="warm_start"):
         SOLVERS.get("nlp-relaxed").from_options({"warm_start": "magic"}, "x.yaml")
+    with pytest.raises(InputError, match="relaxed_transients.*lifted, dropped or model"):
+        SOLVERS.get("nlp-relaxed").from_options({"relaxed_transients": "smooth"}, "x.yaml")
 
 
 def test_sum_up_rounding_respects_dwell_and_mask():
@@ -160,19 +162,20 @@ def test_relaxed_converges_and_rounded_is_integer_feasible_and_compared_with_dp(
     assert dp.summary["fuel_l"] * 0.99 <= rounded.summary["fuel_l"] <= dp.summary["fuel_l"] * 1.03
 
 
-def test_ext_bwd_relaxation_drops_the_transients_converges_and_bounds_dp():
-    """EXT-BWD's default relaxation solves the model with its transient scales at 0 (docs/nlp.md):
+def test_ext_bwd_relaxation_without_transients_converges_and_bounds_dp():
+    """``relaxed_transients: dropped`` solves the model with its transient scales at 0 (docs/nlp.md):
     it converges, lies below DP on the full model, and the rounded result uses the full model."""
     n = 60
+    drop = {"solver.relaxed_transients": "dropped"}
     dp = solve(_problem("dp_paper", n=n, name="hdudds_ext_bwd", **{"solver.soc_levels": 1001}))
     assert dp.status == "ok"
     socf = dp.summary["soc_final"]
-    relaxed = solve(_problem("ipopt_relaxed", n=n, name="hdudds_ext_bwd", soc_final=socf))
+    relaxed = solve(_problem("ipopt_relaxed", n=n, name="hdudds_ext_bwd", soc_final=socf, **drop))
     assert relaxed.status == "ok", relaxed.message
     assert relaxed.metadata["transients_dropped"] is True
     assert "without its transient terms" in relaxed.message  # said, not only flagged
     assert relaxed.summary["fuel_l"] < dp.summary["fuel_l"]
-    rounded = solve(_problem("nlp_rounded", n=n, name="hdudds_ext_bwd", soc_final=socf))
+    rounded = solve(_problem("nlp_rounded", n=n, name="hdudds_ext_bwd", soc_final=socf, **drop))
     assert rounded.status == "ok", rounded.message
     assert rounded.metadata["relaxed"]["transients_dropped"] is True
     assert rounded.metadata["rounding"]["price_source"] == "relaxed NLP multipliers"

@@ -24,10 +24,12 @@ Options (preset keys)
 engine-on evaluation for fuel and engine limits (default true, see docs/nlp.md);
 ``tau_regularization``; ``min_dwell_steps`` and ``engine_min_dwell_steps`` (``nlp-rounded``);
 ``max_steps`` (``minlp``: refuse longer horizons with status failed);
-``relaxed_without_transients`` (EXT-BWD, default true: solve the relaxation with the model
-parameters ``rc_scale = dyn_loss_scale = engine_inertia_scale = 0``, see docs/nlp.md "What the
-EXT-BWD relaxation bounds"; the integer recovery, the rounded re-solve and the re-simulation keep
-the full model);
+``relaxed_transients`` (EXT-BWD): how the relaxation treats the transient terms, ``dropped``
+(default: the model parameters ``rc_scale = dyn_loss_scale = engine_inertia_scale = 0``, a weaker
+bound, docs/nlp.md "What the dropped relaxation bounds"), ``lifted`` (lifted mode transitions,
+exact at integer points, :mod:`.nlp_transitions`; about 5 times slower per solve) or ``model`` (the model's products of
+fractional indicators; IPOPT does not converge on full cycles); the integer recovery, the rounded
+re-solve and the re-simulation always use the full model;
 ``max_rounding_attempts`` (``nlp-rounded``, 1..4).
 """
 from __future__ import annotations
@@ -46,7 +48,9 @@ from .nlp_modes import ecms_warm_start, mode_table
 from .nlp_ocp import FUEL_SCALE, SOC_EQ_SCALE, build_ocp
 from .nlp_sequence import soc_targeting_lambda
 from .nlp_rounding import round_modes
+from .nlp_transitions import lift_x0_mode, transition_lift, with_lifted_transitions
 
+RELAXED_TRANSIENTS = ("lifted", "dropped", "model")
 DEFAULT_IPOPT = {"print_level": 0, "sb": "yes", "max_iter": 3000, "tol": 1e-6, "mu_strategy": "monotone"}
 TAU_BACKOFF_NM = 1e-3
 TAU_UB_NM = 950.0  # the fuel map's torque range; the full-load margin is the real limit
@@ -57,7 +61,7 @@ _COMMON = {
     "dp_preset": (str, "a DP preset name"),
     "perspective": (bool, "true or false"),
     "tau_regularization": (float, "a number >= 0"),
-    "relaxed_without_transients": (bool, "true or false"),
+    "relaxed_transients": (str, "lifted, dropped or model"),
 }
 _EXTRA = {
     "nlp-relaxed": {},
@@ -69,7 +73,7 @@ _EXTRA = {
               "max_steps": (int, "a whole number >= 1")},
 }
 _DEFAULTS = {"ipopt": {}, "warm_start": "ecms", "dp_preset": "dp_fast", "perspective": True,
-             "tau_regularization": 0.0, "relaxed_without_transients": True, "min_dwell_steps": 3, "engine_min_dwell_steps": 3, "gear_rounding": "costate",
+             "tau_regularization": 0.0, "relaxed_transients": "dropped", "min_dwell_steps": 3, "engine_min_dwell_steps": 3, "gear_rounding": "costate",
              "max_rounding_attempts": 4, "bonmin": {}, "max_steps": 60}
 
 
@@ -98,6 +102,8 @@ def _validate(method: str, options: Mapping[str, Any], source: str) -> dict:
             raise InputError(source, k, val, what)
         if k == "max_rounding_attempts" and val > 4:
             raise InputError(source, k, val, what)
+        if k == "relaxed_transients" and val not in RELAXED_TRANSIENTS:
+            raise InputError(source, k, val, what)
         if k == "warm_start" and val not in ("ecms", "dp"):
             raise InputError(source, k, val, what)
         out[k] = val
@@ -119,7 +125,8 @@ def costate_kg_per_soc(lam_g: np.ndarray, built) -> np.ndarray:
     ``-lam_g * FUEL_SCALE / SOC_EQ_SCALE * dSoC`` kg (IPOPT's Lagrangian is f + lam_g' g).
     ``tests/test_nlp.py`` checks the sign and size against a finite difference of the optimum.
     """
-    lam = np.asarray(lam_g, dtype=float).ravel()[0::built.n_g // built.layout.n]
+    # rows past n_g are the lifted-transition rows (:mod:`.nlp_transitions`)
+    lam = np.asarray(lam_g, dtype=float).ravel()[:built.n_g][0::built.n_g // built.layout.n]
     return -lam * FUEL_SCALE / SOC_EQ_SCALE
 
 
@@ -212,22 +219,37 @@ class _NLPBase:
 
     def _solve_relaxed(self, problem, kind="relaxed", plugin="ipopt", plugin_opts=None):
         m, inp, n, x0, table, U0, info = self._setup(problem)
+        treatment = self.options["relaxed_transients"] if (m.extended and kind == "relaxed") else "model"
+        lifted = treatment == "lifted"
+        drop_transients = treatment == "dropped"
         built = build_ocp(m, n, kind, perspective=self.options["perspective"],
-                          tau_regularization=self.options["tau_regularization"])
-        opts = plugin_opts if plugin_opts is not None else self._ipopt_opts()
-        solver, t_create = built.solver(plugin, opts)
+                          tau_regularization=self.options["tau_regularization"], lifted_transients=lifted)
+        pm = np.asarray(m.default_p(), dtype=float).ravel().copy()
         sim = rollout(m, inp, x0, U0)
         bub, b0 = self._brake_guess(inp, sim, n)
         soc_traj = np.append(sim["x"][0, 1:], sim["x_final"][0])
         lay = built.layout
-        w0 = lay.pack_w(soc_traj, U0[0], b0, U0[1], U0[2:])
         lo, hi = soc_window(m, n)
-        lbx = lay.pack_w(lo, np.zeros(n), np.zeros(n), np.zeros(n), np.zeros((m.n_gears, n)))
+        transient0, transient_lo, transient_hi = {}, {}, {}
+        if lifted:
+            t_lift = time.perf_counter()
+            lift = transition_lift(m, inp, table.valid, x0, lay, pm, table.engine_max_torque_nm)
+            built = with_lifted_transitions(built, lift)
+            z0 = lift.weights_of_sequence(U0[1], np.argmax(U0[2:], axis=0) + 1, lift_x0_mode(m, x0))
+            transient0 = {"r_c": sim["r_c"].ravel(), "tau_transient_nm": sim["tau_transient_nm"].ravel()}
+            transient_lo, transient_hi = lift.transient_bounds(n)
+            info.update(lifted_pairs=lift.n_pairs, lifted_rows=int(lift.rows.shape[0]),
+                        lift_s=time.perf_counter() - t_lift)
+        w0 = lay.pack_w(soc_traj, U0[0], b0, U0[1], U0[2:], **transient0)
+        lbx = lay.pack_w(lo, np.zeros(n), np.zeros(n), np.zeros(n), np.zeros((m.n_gears, n)), **transient_lo)
         ubx = lay.pack_w(hi, np.full(n, TAU_UB_NM), bub, table.engine_mask.astype(float),
-                         table.gear_mask.astype(float))
+                         table.gear_mask.astype(float), **transient_hi)
         lbx[n - 1] = ubx[n - 1] = problem.soc_final
-        pm = np.asarray(m.default_p(), dtype=float).ravel().copy()
-        drop_transients = bool(self.options["relaxed_without_transients"] and m.extended and kind == "relaxed")
+        if lifted:
+            w0, lbx, ubx = (np.concatenate([w0, z0]), np.concatenate([lbx, np.zeros(lift.n_pairs)]),
+                            np.concatenate([ubx, np.full(lift.n_pairs, np.inf)]))
+        opts = plugin_opts if plugin_opts is not None else self._ipopt_opts()
+        solver, t_create = built.solver(plugin, opts)
         if drop_transients:
             # EXT-BWD's transient terms evaluated at fractional indicators (products of current
             # and previous indicators, fmin / fmax kinks) keep IPOPT from converging (docs/nlp.md).
@@ -236,7 +258,7 @@ class _NLPBase:
             names = [q[0] for q in m.signature.p]
             for nm in TRANSIENT_SCALES:
                 pm[names.index(nm)] = 0.0
-        p = lay.pack_p(inp.v, x0, pm)
+        p = lay.pack_p(inp.v, x0, pm, engine_max_torque_nm=table.engine_max_torque_nm if lifted else None)
         t0 = time.perf_counter()
         with native_output_to_stderr(), built.progress(f"{self.method} {plugin} ({kind}, {n} steps)"):
             sol = solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg)
@@ -249,7 +271,7 @@ class _NLPBase:
                 # wall time in each NLP function; the rest of solve_s is IPOPT itself (mostly MUMPS)
                 "function_wall_s": {k[len("t_wall_"):]: float(v) for k, v in stats.items()
                                     if k.startswith("t_wall_") and k != "t_wall_total"},
-                "transients_dropped": drop_transients, **info}
+                "transients_dropped": drop_transients, "relaxed_transients": treatment, **info}
         d = lay.split_w(np.asarray(sol["x"]))
         d["costate_kg_per_soc"] = costate_kg_per_soc(np.asarray(sol["lam_g"]), built)
         return m, inp, n, x0, table, d, meta

@@ -30,6 +30,9 @@ class ModeTable:
     fuel_kg, e_batt_j : ndarray, shape (M, N)
         Fuel and battery energy of each candidate.
     feasible : ndarray of bool, shape (M, N)
+    engine_max_torque_nm : ndarray, shape (n_gears, N)
+        The model's ``engine_torque_max_nm`` margin with the engine on at tau_eR = 0 in every
+        gear, i.e. the full-load torque at that gear's speed.
     """
 
     valid: np.ndarray
@@ -39,6 +42,7 @@ class ModeTable:
     fuel_kg: np.ndarray
     e_batt_j: np.ndarray
     feasible: np.ndarray
+    engine_max_torque_nm: np.ndarray
 
     @property
     def gear_mask(self) -> np.ndarray:
@@ -70,8 +74,11 @@ def mode_table(model, inputs, soc0: float, n: int, n_tau: int = 9, tol: float = 
             cols_e.append(np.full(n, e))
     ck, cg, ce = (np.concatenate(a) for a in (cols_k, cols_g, cols_e))
     out0 = _eval(model, soc0, np.zeros(ck.size), ce, cg, v[:, ck])
-    tmax = np.maximum(out0["margins"][MARGIN_NAMES.index("engine_torque_max_nm")], 0.0)
+    tmax_margin = out0["margins"][MARGIN_NAMES.index("engine_torque_max_nm")]
+    tmax = np.maximum(tmax_margin, 0.0)
     on = ce == 1
+    engine_max = np.zeros((ng, n))
+    engine_max[cg[on] - 1, ck[on]] = tmax_margin[on]
     # pass 2: engine-on candidates at fractions of full load
     fr = np.linspace(0.0, 1.0, n_tau)[1:]
     k2 = np.tile(ck[on], fr.size)
@@ -96,7 +103,8 @@ def mode_table(model, inputs, soc0: float, n: int, n_tau: int = 9, tol: float = 
     valid = np.zeros((2, ng, n), dtype=bool)
     np.logical_or.at(valid, (E.astype(int), G - 1, K), feas)
     return ModeTable(valid=valid, tau=arr(T), en=arr(E), gear=arr(G).astype(int),
-                     fuel_kg=arr(fuel), e_batt_j=arr(pb * td), feasible=arr(feas))
+                     fuel_kg=arr(fuel), e_batt_j=arr(pb * td), feasible=arr(feas),
+                     engine_max_torque_nm=engine_max)
 
 
 def _eval(model, soc0, tau, en, gear, v):

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from ..models.powertrain import step_outputs
 from ..models.signature import MARGIN_NAMES
 from ..progress import progress
 from .nlp_stage import StageDerivatives, build_stage_derivatives, map_lifted_stage
@@ -70,35 +71,60 @@ class OCPLayout:
     kind: str
     nx: int
     np_model: int
+    lifted_transients: bool = False
 
     @property
     def integers_are_variables(self) -> bool:
         return self.kind != "fixed"
 
     @property
+    def n_transient(self) -> int:
+        """Per-step transient variables (r_c, tau_transient / TAU_SCALE) of the lifted relaxation."""
+        return 2 if self.lifted_transients else 0
+
+    @property
+    def nv(self) -> int:
+        """Per-step entries of the external-input block of ``p``: the model's ``v`` and, for the
+        lifted relaxation, the full-load torque of every gear at that step."""
+        return 3 + (self.n_gears if self.lifted_transients else 0)
+
+    @property
     def nw(self) -> int:
-        return self.n * (3 + (1 + self.n_gears if self.integers_are_variables else 0))
+        return self.n * (3 + (1 + self.n_gears if self.integers_are_variables else 0) + self.n_transient)
 
     def split_w(self, w: np.ndarray) -> dict[str, np.ndarray]:
         """Unscaled blocks ``soc`` (N, end of step), ``tau_eR_nm`` (N), ``brake_w_nm`` (N, wheel
-        brake torque), ``engine_on`` (N) and ``gear_w`` (ng x N)."""
+        brake torque), ``engine_on`` (N) and ``gear_w`` (ng x N); with lifted transients also
+        ``r_c`` and ``tau_transient_nm`` (N each)."""
         w = np.asarray(w, dtype=float).ravel()
         n, ng = self.n, self.n_gears
         out = {"soc": w[:n], "tau_eR_nm": w[n:2 * n] * TAU_SCALE, "brake_w_nm": w[2 * n:3 * n] * TAU_SCALE}
         if self.integers_are_variables:
             out["engine_on"] = w[3 * n:4 * n]
-            out["gear_w"] = w[4 * n:].reshape(n, ng).T
+            out["gear_w"] = w[4 * n:(4 + ng) * n].reshape(n, ng).T
+        if self.lifted_transients:
+            out["r_c"] = w[(4 + ng) * n:(5 + ng) * n]
+            out["tau_transient_nm"] = w[(5 + ng) * n:(6 + ng) * n] * TAU_SCALE
         return out
 
-    def pack_w(self, soc, tau_eR_nm, brake_w_nm, engine_on=None, gear_w=None) -> np.ndarray:
+    def pack_w(self, soc, tau_eR_nm, brake_w_nm, engine_on=None, gear_w=None, r_c=None,
+               tau_transient_nm=None) -> np.ndarray:
         parts = [np.asarray(soc, float).ravel(), np.asarray(tau_eR_nm, float).ravel() / TAU_SCALE,
                  np.asarray(brake_w_nm, float).ravel() / TAU_SCALE]
         if self.integers_are_variables:
             parts += [np.asarray(engine_on, float).ravel(), np.asarray(gear_w, float).T.ravel()]
+        if self.lifted_transients:
+            parts += [np.broadcast_to(np.asarray(r_c, float).ravel(), (self.n,)),
+                      np.broadcast_to(np.asarray(tau_transient_nm, float).ravel(), (self.n,)) / TAU_SCALE]
         return np.concatenate(parts)
 
-    def pack_p(self, v, x0, p_model, engine_on=None, gear_w=None) -> np.ndarray:
-        parts = [np.asarray(v, float)[:, :self.n].T.ravel(), np.asarray(x0, float).ravel(),
+    def pack_p(self, v, x0, p_model, engine_on=None, gear_w=None, engine_max_torque_nm=None) -> np.ndarray:
+        """The parameter vector; ``engine_max_torque_nm`` (n_gears x N, the lifted relaxation
+        only) is the engine's full-load torque in every gear at every step."""
+        vb = np.asarray(v, float)[:3, :self.n]
+        if self.lifted_transients:
+            vb = np.vstack([vb, np.asarray(engine_max_torque_nm, float)[:, :self.n]])
+        parts = [vb.T.ravel(), np.asarray(x0, float).ravel(),
                  np.asarray(p_model, float).ravel()]
         if not self.integers_are_variables:
             parts += [np.asarray(engine_on, float).ravel(), np.asarray(gear_w, float).T.ravel()]
@@ -211,45 +237,61 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 _CACHE: dict = {}
 
 
-def _stage_function(model, kind: str, perspective: bool, tau_regularization: float) -> ca.Function:
+def _stage_function(model, kind: str, perspective: bool, tau_regularization: float,
+                    lifted_transients: bool = False) -> ca.Function:
     """SX Function ``(zp, z, v, pm) -> (f, g)`` of one step of the NLP (module doc).
 
     ``zp = (soc, engine_on, gear_1..n)`` of the previous step (for step 0: the initial state),
-    ``z = (soc, tau / TAU_SCALE, brake / TAU_SCALE, engine_on, gear_1..n)`` of this step,
-    ``v`` the external inputs, ``pm`` the model parameters.
+    ``z = (soc, tau / TAU_SCALE, brake / TAU_SCALE, engine_on, gear_1..n)`` of this step (with
+    ``lifted_transients`` followed by ``r_c, tau_transient / TAU_SCALE``), ``v`` the external
+    inputs, ``pm`` the model parameters.
     """
-    zp, z, vk, pm, f, g = _stage_expressions(model, kind, perspective, tau_regularization)
+    zp, z, vk, pm, f, g = _stage_expressions(model, kind, perspective, tau_regularization,
+                                             lifted_transients=lifted_transients)
     return ca.Function("nlp_stage", [zp, z, vk, pm], [f, g], ["zp", "z", "v", "pm"], ["f", "g"])
 
 
-def _stage_expressions(model, kind, perspective, tau_regularization, step=None):
+def _stage_expressions(model, kind, perspective, tau_regularization, step=None, lifted_transients=False):
     """Symbols ``zp, z, v, pm`` and the stage's ``f, g`` at them (:func:`_stage_function`).
-    ``step(x, u, v, p)`` returns the model's named outputs; by default it is ``model.step``
-    (:func:`.nlp_stage.map_lifted_stage` passes the same equations with lifted maps)."""
+    ``step(x, u, v, p, transients)`` returns the model's named outputs; by default it is
+    ``model.step`` (:func:`.nlp_stage.map_lifted_stage` passes the same equations with lifted
+    maps).  With ``lifted_transients`` the stage's own variables ``r_c`` and ``tau_transient``
+    replace the model's transient terms (``powertrain.step_outputs``, argument ``transients``);
+    :mod:`.nlp_transitions` ties them to lifted mode transitions."""
     if step is None:
-        def step(x, u, v, p):
-            return model.step(x=x, u=u, v=v, p=p)
+        def step(x, u, v, p, transients=None):
+            if transients is None:
+                return model.step(x=x, u=u, v=v, p=p)
+            return step_outputs(model.components, model.extended, x, u, v, p, transients)
     ng = model.n_gears
     integers_var = kind != "fixed"
     zp = ca.SX.sym("zp", 2 + ng)
-    z = ca.SX.sym("z", 4 + ng)
-    vk = ca.SX.sym("v", 3)
+    z = ca.SX.sym("z", 4 + ng + (2 if lifted_transients else 0))
+    vk = ca.SX.sym("v", 3 + (ng if lifted_transients else 0))
     pm = ca.SX.sym("pm", len(model.signature.p))
     soc_start, en_prev, g_prev = zp[0], zp[1], zp[2:]
-    soc, tau, brk, en, g = z[0], z[1], z[2], z[3], z[4:]
+    soc, tau, brk, en, g = z[0], z[1], z[2], z[3], z[4:4 + ng]
+    transients = (z[4 + ng], z[5 + ng] * TAU_SCALE) if lifted_transients else None
     X = ca.vertcat(soc_start, en_prev, g_prev) if model.extended else soc_start
     # wheel brake torque: the driveline sees tau_w + brake (module doc, "brakes")
     v = ca.vertcat(vk[0] + brk * TAU_SCALE, vk[1], vk[2])
-    res = step(X, ca.vertcat(tau * TAU_SCALE, en, g), v, pm)
+    res = step(X, ca.vertcat(tau * TAU_SCALE, en, g), v, pm, transients)
     margins = res["margins"]
     fuel = res["fuel_kg"]
     if perspective and integers_var:
         # Same step, engine forced on: exact at en in {0, 1}, the perspective between (module doc)
-        res_on = step(X, ca.vertcat(tau * TAU_SCALE, 1, g), v, pm)
+        res_on = step(X, ca.vertcat(tau * TAU_SCALE, 1, g), v, pm, transients)
         fuel = en * res_on["fuel_kg"]
         rows = []
         for i, name in enumerate(MARGIN_NAMES):
-            if name == "engine_torque_max_nm":
+            if name == "engine_torque_max_nm" and lifted_transients:
+                # convexified over gears: the full-load torque of each gear (a parameter of the
+                # step) weighted by the gear weights, instead of the curve at the contracted
+                # speed, whose corners stall IPOPT (docs/nlp.md, "Lifted transitions").  The
+                # model's margin is tau_e,max(omega) - tau_eR at engine on, so both agree at
+                # one-hot gears (tested).
+                rows.append(ca.dot(g, vk[3:]) - tau * TAU_SCALE)
+            elif name == "engine_torque_max_nm":
                 rows.append(res_on["margins"][i])
             elif name in ("engine_speed_min_radps", "engine_speed_max_radps"):
                 rows.append(en * res_on["margins"][i])
@@ -279,10 +321,11 @@ def _stage_args(model, lay: "OCPLayout", w, pvec):
     NLP vector ``w`` and parameter vector ``pvec`` (SX or MX)."""
     n, ng, npm = lay.n, lay.n_gears, lay.np_model
     soc, tau, brk = w[:n].T, w[n:2 * n].T, w[2 * n:3 * n].T
-    V = ca.reshape(pvec[:3 * n], 3, n)
-    x0 = pvec[3 * n:3 * n + model.nx]
-    pm = pvec[3 * n + model.nx:3 * n + model.nx + npm]
-    rest = w[3 * n:] if lay.integers_are_variables else pvec[3 * n + model.nx + npm:]
+    nvb = lay.nv * n
+    V = ca.reshape(pvec[:nvb], lay.nv, n)
+    x0 = pvec[nvb:nvb + model.nx]
+    pm = pvec[nvb + model.nx:nvb + model.nx + npm]
+    rest = w[3 * n:(4 + ng) * n] if lay.integers_are_variables else pvec[nvb + model.nx + npm:]
     en = rest[:n].T
     g = ca.reshape(rest[n:], ng, n)
     if model.extended:
@@ -292,11 +335,14 @@ def _stage_args(model, lay: "OCPLayout", w, pvec):
     Zp = ca.vertcat(ca.horzcat(x0[0], soc[:, :n - 1]), ca.horzcat(en0, en[:, :n - 1]),
                     ca.horzcat(g0, g[:, :n - 1]))
     Z = ca.vertcat(soc, tau, brk, en, g)
+    if lay.lifted_transients:
+        Z = ca.vertcat(Z, ca.reshape(w[(4 + ng) * n:], n, 2).T)
     return Zp, Z, V, ca.repmat(pm, 1, n)
 
 
 def build_ocp(model, n: int, kind: str = "relaxed", perspective: bool = True,
-              tau_regularization: float = 0.0, compiled_derivatives: bool = True) -> BuiltOCP:
+              tau_regularization: float = 0.0, compiled_derivatives: bool = True,
+              lifted_transients: bool = False) -> BuiltOCP:
     """Build (or fetch from the cache) the full-cycle NLP for ``model`` over ``n`` steps.
 
     Parameters
@@ -315,6 +361,10 @@ def build_ocp(model, n: int, kind: str = "relaxed", perspective: bool = True,
     compiled_derivatives : bool
         Give the solver the stage-wise derivatives of :mod:`.nlp_stage` (generated C when a
         compiler is available); False lets CasADi differentiate the whole NLP graph.
+    lifted_transients : bool
+        ``relaxed`` kind only: every step gets the variables ``r_c`` and ``tau_transient`` in
+        place of the model's transient terms; :mod:`.nlp_transitions` adds the lifted mode
+        transitions that define them.
 
     Returns
     -------
@@ -322,17 +372,20 @@ def build_ocp(model, n: int, kind: str = "relaxed", perspective: bool = True,
     """
     if kind not in KINDS:
         raise ValueError(kind)
-    key = (id(model), model.name, n, kind, perspective, tau_regularization, compiled_derivatives)
+    if lifted_transients and kind != "relaxed":
+        raise ValueError("lifted transients are a relaxation: kind must be 'relaxed'")
+    key = (id(model), model.name, n, kind, perspective, tau_regularization, compiled_derivatives,
+           lifted_transients)
     hit = _CACHE.get(key)
     if hit is not None and hit[0] is model:
         return hit[1]
     t0 = time.perf_counter()
     ng = model.n_gears
     npm = len(model.signature.p)
-    lay = OCPLayout(n=n, n_gears=ng, kind=kind, nx=model.nx, np_model=npm)
+    lay = OCPLayout(n=n, n_gears=ng, kind=kind, nx=model.nx, np_model=npm, lifted_transients=lifted_transients)
     nw = lay.nw
-    npar = 3 * n + model.nx + npm + (0 if lay.integers_are_variables else n * (1 + ng))
-    stage = _stage_function(model, kind, perspective, tau_regularization)
+    npar = lay.nv * n + model.nx + npm + (0 if lay.integers_are_variables else n * (1 + ng))
+    stage = _stage_function(model, kind, perspective, tau_regularization, lifted_transients)
     w = ca.SX.sym("w", nw)
     pvec = ca.SX.sym("p", npar)
     Fs, Gs = stage.map(n)(*_stage_args(model, lay, w, pvec))
@@ -347,11 +400,13 @@ def build_ocp(model, n: int, kind: str = "relaxed", perspective: bool = True,
     nlp = {"x": w, "p": pvec, "f": ca.sum2(Fs), "g": G}
     derivs = None
     if compiled_derivatives:
-        lifted = map_lifted_stage(model, lambda step: _stage_expressions(model, kind, perspective,
-                                                                          tau_regularization, step))
+        lifted = map_lifted_stage(model, lambda step: _stage_expressions(
+            model, kind, perspective, tau_regularization, step, lifted_transients))
         derivs = build_stage_derivatives(stage, n, ng, nw, npar, m_per, lay.integers_are_variables,
-                                         lambda x, p: _stage_args(model, lay, x, p), lifted=lifted)
-    discrete = [False] * (3 * n) + ([True] * (n * (1 + ng)) if lay.integers_are_variables else [])
+                                         lambda x, p: _stage_args(model, lay, x, p), lifted=lifted,
+                                         n_transient=lay.n_transient)
+    discrete = ([False] * (3 * n) + ([True] * (n * (1 + ng)) if lay.integers_are_variables else [])
+                + [False] * (n * lay.n_transient))
     built = BuiltOCP(layout=lay, nlp=nlp, lbg=lbg, ubg=ubg, discrete=discrete,
                      build_s=time.perf_counter() - t0, n_g=m_per * n, derivatives=derivs)
     _CACHE[key] = (model, built)

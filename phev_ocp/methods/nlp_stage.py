@@ -52,9 +52,10 @@ class StageDerivatives:
     stage_hess: ca.Function  # (y, zp, z, v, pm, sigma, lam) -> Hessian nonzeros, one stage
 
 
-def stage_variable_index(n: int, ng: int, integers_are_variables: bool) -> np.ndarray:
+def stage_variable_index(n: int, ng: int, integers_are_variables: bool, n_transient: int = 0) -> np.ndarray:
     """Global index into ``w`` of every stage variable at every step, shape (n_stage_vars, N); -1
-    where the stage variable is not an NLP variable (the previous step of step 0)."""
+    where the stage variable is not an NLP variable (the previous step of step 0).
+    ``n_transient`` per-step variables (lifted transients) follow the gear weights in ``w``."""
     k = np.arange(n)
     prev_ok = k >= 1
     rows = []
@@ -65,6 +66,7 @@ def stage_variable_index(n: int, ng: int, integers_are_variables: bool) -> np.nd
             rows.append(np.where(prev_ok, 4 * n + (k - 1) * ng + j, -1))  # gear j of step k-1
         rows += [k, n + k, 2 * n + k, 3 * n + k]
         rows += [4 * n + k * ng + j for j in range(ng)]
+        rows += [(4 + ng + i) * n + k for i in range(n_transient)]
     else:
         rows.append(np.where(prev_ok, k - 1, -1))
         rows += [k, n + k, 2 * n + k]
@@ -132,8 +134,8 @@ def map_lifted_stage(model, stage_expressions) -> LiftedStage:
     (module doc).  ``step(x, u, v, p)`` is handed the model's equations with Taylor maps."""
     comp = _TaylorMapComponents(model.params)
 
-    def step(x, u, v, p):
-        return step_outputs(comp, model.extended, x, u, v, p)
+    def step(x, u, v, p, transients=None):
+        return step_outputs(comp, model.extended, x, u, v, p, transients)
 
     zp, z, vk, pm, f, g = stage_expressions(step)
     q = ca.vertcat(*[c[0] for c in comp.coefficients])
@@ -144,7 +146,7 @@ def map_lifted_stage(model, stage_expressions) -> LiftedStage:
 
 def build_stage_derivatives(stage_fun: ca.Function, n: int, ng: int, nw: int, n_p: int, m_per: int,
                             integers_are_variables: bool, args_mx, compile_c: bool = True,
-                            lifted: LiftedStage | None = None) -> StageDerivatives:
+                            lifted: LiftedStage | None = None, n_transient: int = 0) -> StageDerivatives:
     """Compile the stage derivatives of ``stage_fun`` and assemble the NLP's derivative Functions.
 
     Parameters
@@ -163,6 +165,9 @@ def build_stage_derivatives(stage_fun: ca.Function, n: int, ng: int, nw: int, n_
     lifted : LiftedStage, optional
         The same stage with lifted maps (:func:`map_lifted_stage`): the derivatives are taken of
         it, with one evaluation per map instead of one per seed direction.
+    n_transient : int
+        Per-step lifted-transient variables at the end of the stage's ``z``
+        (:func:`stage_variable_index`).
     """
     zp = ca.SX.sym("zp", stage_fun.size1_in(0))
     z = ca.SX.sym("z", stage_fun.size1_in(1))
@@ -207,7 +212,7 @@ def build_stage_derivatives(stage_fun: ca.Function, n: int, ng: int, nw: int, n_
     threads = max(1, min(os.cpu_count() or 1, 8))
     d0m, d1m, d2m = (d.map(n, "thread", threads) for d in (d0, d1, d2))
 
-    gidx = stage_variable_index(n, ng, integers_are_variables)  # (nv, n)
+    gidx = stage_variable_index(n, ng, integers_are_variables, n_transient)  # (nv, n)
     # gradient: entry i of stage k adds to w[gidx[i, k]]
     A_grad = _scatter(np.arange(nv), gidx, nv, nw, n)
     # Jacobian: stage k's rows are k*m_per + r; columns are global; no two stages share an entry

@@ -22,6 +22,7 @@ import numpy as np
 from ..params import Curve, Grid2D, VehicleParamSet
 
 RPM = np.pi / 30.0  # rad/s per rpm
+DISCRIMINANT_FLOOR_V2 = 1e-6  # battery: floor under the square root of eq. 6 (see ``battery``)
 
 
 def _interp1(name: str, curve: Curve, xscale: float = 1.0, yscale: float = 1.0) -> ca.Function:
@@ -194,8 +195,11 @@ class Components:
         r = n * res(s) + b.interconnect_resistance_ohm
         disc = u_oc ** 2 - 4.0 * r * p
         # fmax keeps the square root real where the bound "discriminant >= 0" is violated; the
-        # margin reports the violation, so consumers never see NaN.
-        current = (u_oc - ca.sqrt(ca.fmax(disc, 0.0))) / (2.0 * r)
+        # margin reports the violation, so consumers never see NaN.  The floor is 1 mV^2 rather
+        # than 0 so that the derivative stays finite there too (sqrt'(0) * 0 is NaN, which stops
+        # IPOPT at a trial point); it moves the current by < 1e-3 V / 2R, only where the margin is
+        # below 1e-6 V^2.
+        current = (u_oc - ca.sqrt(ca.fmax(disc, DISCRIMINANT_FLOOR_V2))) / (2.0 * r)
         soc_next = soc - self.params.sample_time_s * current / b.capacity_c
         return ca.Function("battery", [soc, p], [soc_next, current, u_oc, r, disc],
                            ["soc", "p_batt_w"],

@@ -166,19 +166,27 @@ def build_model(kind: str = "ext-bwd", params: VehicleParamSet | None = None) ->
     return Model(name=kind, params=params, signature=sig, step=step, components=comp, extended=extended)
 
 
-def step_outputs(c: Components, extended: bool, x, u, v, p) -> dict:
+def step_outputs(c: Components, extended: bool, x, u, v, p, transients=None) -> dict:
     """The expressions of ``step``'s named outputs (``x_next``, ``margins`` and ``OUTPUT_NAMES``)
     at the SX expressions ``x, u, v, p``, built from the components ``c``.
 
     ``build_model`` makes ``step`` from this.  A consumer that needs the same equations with a
     different representation of a map (the NLP's Hessian, :mod:`phev_ocp.methods.nlp_stage`)
     calls it with its own ``Components``; the equations are still only those below.
+
+    ``transients``, optional, is a pair ``(r_c, tau_transient_nm)`` that replaces the two ways
+    EXT-BWD's transient terms act on the torque balance (eq. 15-16): the engine torque reduction
+    ``r_c`` and the M/G torque ``(p_dyn + p_engine_inertia) / omega_MG`` of the transient power.
+    At one-hot indicators ``step`` itself gives both as the outputs ``r_c`` and
+    ``tau_transient_nm``; the NLP's lifted relaxation (:mod:`phev_ocp.methods.nlp_transitions`)
+    passes their convex combinations over lifted mode transitions.  The energy outputs
+    (``e_mcl_j`` ...) stay those of ``x`` and ``u``.
     """
-    out, margins = _step_expressions(c, extended, x, u, v, p)
+    out, margins = _step_expressions(c, extended, x, u, v, p, transients)
     return {**out, "margins": ca.vertcat(*margins)}
 
 
-def _step_expressions(c: Components, extended: bool, x, u, v, p):
+def _step_expressions(c: Components, extended: bool, x, u, v, p, transients=None):
     """The model equations.  Returns (named outputs, list of margins in MARGIN_NAMES order)."""
     prm = c.params
     n = prm.n_gears
@@ -259,11 +267,14 @@ def _step_expressions(c: Components, extended: bool, x, u, v, p):
         p_eng_inertia = (m_add_on * inertia_scale * engine_stays * same_gear
                          * 0.5 * i_e * (omega_mg ** 2 - omega_mg_prev ** 2) / td)
 
+    omega_guard = ca.fmax(omega_mg, 1.0)  # P/omega at standstill: no rotation, the loss is 0 there
+    tau_transient = (p_dyn + p_eng_inertia) / omega_guard
+    if transients is not None:
+        r_c, tau_transient = transients
     # eq. 15-16: delivered engine torque and M/G torque balance
     tau_e = en * tau_eR * (1 - r_c)
     delta_tau_e = tau_eR - tau_e
-    omega_guard = ca.fmax(omega_mg, 1.0)  # P/omega at standstill: no rotation, the loss is 0 there
-    tau_mg_req = tau_is + (p_dyn + p_eng_inertia) / omega_guard - tau_e
+    tau_mg_req = tau_is + tau_transient - tau_e
     tau_mg_max, tau_mg_min = c.mg_torque_limits(omega_mg)
     # eq. 13: mechanical brakes take what the M/G cannot regenerate
     tau_mg = ca.fmax(tau_mg_req, tau_mg_min)
@@ -300,7 +311,7 @@ def _step_expressions(c: Components, extended: bool, x, u, v, p):
         "p_tr_loss_w": p_tr_loss, "p_mg_loss_w": p_el - tau_mg * omega_mg,
         "p_batt_loss_w": current ** 2 * r_batt, "p_engine_inertia_w": p_eng_inertia,
         "e_mcl_j": e_mcl, "e_sync_s_j": e_sync_s, "e_sync_r_j": e_sync_r, "e_mg_sync_j": e_mg,
-        "e_e_on_j": e_on, "p_dyn_loss_w": p_dyn, "r_c": r_c,
+        "e_e_on_j": e_on, "p_dyn_loss_w": p_dyn, "r_c": r_c, "tau_transient_nm": tau_transient,
     }
     assert tuple(out) == OUTPUT_NAMES
     if extended:

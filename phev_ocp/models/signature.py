@@ -58,6 +58,7 @@ OUTPUTS = (
     ("e_e_on_j", "J", "engine-on loss (eq. 29)"),
     ("p_dyn_loss_w", "W", "transient power loss (eq. 18)"),
     ("r_c", "-", "engine torque reduction coefficient (eq. 16)"),
+    ("tau_transient_nm", "N m", "M/G torque of the transient power, (p_dyn + p_engine_inertia) / omega_MG (eq. 15)"),
 )
 OUTPUT_NAMES = tuple(o[0] for o in OUTPUTS)
 

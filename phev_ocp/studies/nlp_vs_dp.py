@@ -56,7 +56,8 @@ def _nlp_rows(prob_path, sets, cfg):
                "fuel_l": _fuel_l(prob, rel.get("objective_fuel_g")), "soc_final": prob.soc_final,
                "wall_s": (rel.get("build_s") or 0) + (rel.get("solver_create_s") or 0) + (rel.get("solve_s") or 0),
                "detail": f"{rel.get('return_status')}, {rel.get('iter_count')} it, warm start {rel.get('warm_start')}"
-                         + (", transient terms dropped" if rel.get("transients_dropped") else "")}
+                         + (f", transients {rel['relaxed_transients']}" if prob.model.extended else "")
+                         + (f" ({rel['lifted_pairs']} pairs)" if rel.get("lifted_pairs") else "")}
     rounded = {"status": r.status, "fuel_l": r.summary.get("fuel_l"), "soc_final": r.summary.get("soc_final"),
                "wall_s": wall,
                "detail": f"{(r.metadata.get('rounding') or {}).get('method', 'sur/ratio')} recovery "
@@ -156,8 +157,8 @@ def reproduce_nlp(args) -> int:
           f"NLP: `nlp_rounded` preset (costate recovery) with `warm_start: dp` (preset `{cfg['warm_dp_preset']}`), "
           f"IPOPT `max_wall_time` {cfg['ipopt_wall_s']:.0f} s per IPOPT solve, "
           f"{cfg['rounding_attempts']} rounding attempt(s).  Bonmin (B-BB) `time_limit` {cfg['bonmin_time_s']:.0f} s.",
-          "'relaxed' is the NLP objective of the relaxation (gears/engine in [0,1]; for EXT-BWD without the "
-          "transient terms, docs/nlp.md 'What the EXT-BWD relaxation bounds'); 'rounded' is the integer "
+          "'relaxed' is the NLP objective of the relaxation (gears/engine in [0,1]; for EXT-BWD the transient "
+          "terms as the detail says: `lifted` over mode transitions, docs/nlp.md 'Lifted transitions'); 'rounded' is the integer "
           "solution re-simulated through the model.  A row with status `failed` did not converge: the detail "
           "column gives the solver's return status; its fuel is that of the last iterate and is not a valid result.",
           "", "## Full cycles, CS mode (SoC 0.30 -> DP's SoC(t_f) for the target 0.30)", "",

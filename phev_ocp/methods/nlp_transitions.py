@@ -1,0 +1,273 @@
+"""Lifted mode transitions: EXT-BWD's relaxation with its transient terms (docs/nlp.md).
+
+EXT-BWD's transient terms are products of the current and the previous step's indicators
+(``en (1 - en_prev)``, ``g.g_prev``, the stage overlaps ...).  Evaluated at fractional
+indicators they are indefinite polynomials with kinks, and IPOPT does not converge on them.
+
+They act on the rest of the model only through two numbers per step (``powertrain.step_outputs``,
+argument ``transients``): the engine torque reduction ``r_c`` and the M/G torque of the
+transient power ``tau_transient``.  At a one-hot transition (previous mode i, mode j) of step k
+both are constants of the cycle, since the speeds are fixed by the gear and the wheel speed.
+So the relaxation gets one weight ``z >= 0`` per (step, previous mode, mode) and
+
+* ``r_c[k] = sum z r_c(i -> j, k)``, ``tau_transient[k] = sum z tau_transient(i -> j, k)``, the
+  constants from one batched call of the model's ``step`` at the one-hot pairs;
+* marginals: the weights of the pairs *into* engine status / gear of step k sum to ``en[k]`` /
+  ``g[k]``, those *out of* the engine status / gear of step k - 1 to ``en[k-1]`` / ``g[k-1]``.
+
+Every row is linear, so the bilinear products become linear in ``z`` (the transportation
+polytope of the two steps' mode weights).  At one-hot ``en``, ``g`` the marginals force ``z``
+onto the one pair of the sequence, so the NLP is the model there, transients included.  The
+weights of step k's pairs and its two transient numbers are NLP variables; the nonlinear stage
+is BWD's plus those two inputs, and the stage derivatives stay compiled (:mod:`.nlp_stage`).
+
+Pairs are those between modes of the mode mask (:class:`.nlp_modes.ModeTable`).  At a
+standstill step (wheel at rest at both ends of the step, no wheel torque) every gear costs the
+same and no transient arises, so only gear-keeping pairs are kept there, except at the last
+step of a standstill, where every gear may be entered.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sps
+
+from ..models.signature import MARGIN_NAMES
+from .nlp_ocp import TAU_SCALE, BuiltOCP
+
+
+@dataclass
+class TransitionLift:
+    """Lifted transitions of one problem: the pairs, their transient constants and the rows.
+
+    Attributes
+    ----------
+    step, prev_mode, mode : ndarray of int, shape (P,)
+        Step of each pair and its previous / current mode ``e * n_gears + (gear - 1)``.
+    r_c, tau_transient_nm : ndarray, shape (P,)
+        The model's ``r_c`` and ``tau_transient_nm`` at the pair (one-hot indicators).
+    rows : scipy.sparse.csr_matrix
+        Linear equality rows ``rows @ [w; z] = 0`` (marginals and the two definitions).
+    n_gears : int
+    """
+
+    step: np.ndarray
+    prev_mode: np.ndarray
+    mode: np.ndarray
+    r_c: np.ndarray
+    tau_transient_nm: np.ndarray
+    rows: sps.csr_matrix
+    n_gears: int
+
+    @property
+    def n_pairs(self) -> int:
+        return int(self.step.size)
+
+    def transient_bounds(self, n: int) -> tuple[dict, dict]:
+        """Per-step bounds of ``r_c`` and ``tau_transient_nm``: the range of the step's pair
+        constants, which any convex combination of them obeys (``pack_w`` keywords)."""
+        lo, hi = {}, {}
+        for name in ("r_c", "tau_transient_nm"):
+            vals = getattr(self, name)
+            a, b = np.full(n, np.inf), np.full(n, -np.inf)
+            np.minimum.at(a, self.step, vals)
+            np.maximum.at(b, self.step, vals)
+            lo[name], hi[name] = a, b
+        return lo, hi
+
+    def weights_of_sequence(self, engine_on, gear, x0_mode: int) -> np.ndarray:
+        """``z`` of an integer mode sequence (1 on the pair it uses, where the pair exists)."""
+        modes = np.asarray(engine_on, dtype=int) * self.n_gears + np.asarray(gear, dtype=int) - 1
+        prev = np.concatenate([[x0_mode], modes[:-1]])
+        z = np.zeros(self.n_pairs)
+        hit = (self.prev_mode == prev[self.step]) & (self.mode == modes[self.step])
+        z[hit] = 1.0
+        return z
+
+
+def _standstill(inputs, n: int) -> np.ndarray:
+    v = inputs.v[:, :n]
+    return (np.abs(v[1]) < 1e-9) & (np.abs(v[2]) < 1e-9) & (np.abs(v[0]) < 1e-9)
+
+
+def transition_pairs(valid: np.ndarray, standstill: np.ndarray, x0_mode: int):
+    """Pairs (step, previous mode, mode) between masked modes (module doc).
+
+    Parameters
+    ----------
+    valid : ndarray of bool, shape (2, n_gears, N)
+        Mode mask ``valid[e, j, k]``.
+    standstill : ndarray of bool, shape (N,)
+    x0_mode : int
+        Mode of the initial state (the previous mode of step 0).
+    """
+    _, ng, n = valid.shape
+    flat = valid.reshape(2 * ng, n)  # mode e * ng + j
+    steps, prevs, curs = [], [], []
+    for k in range(n):
+        cur = np.flatnonzero(flat[:, k])
+        prev = np.array([x0_mode]) if k == 0 else np.flatnonzero(flat[:, k - 1])
+        P, C = np.meshgrid(prev, cur, indexing="ij")
+        P, C = P.ravel(), C.ravel()
+        if standstill[k] and k + 1 < n and standstill[k + 1]:
+            keep = (P % ng) == (C % ng)
+            P, C = P[keep], C[keep]
+        steps.append(np.full(P.size, k))
+        prevs.append(P)
+        curs.append(C)
+    return np.concatenate(steps), np.concatenate(prevs), np.concatenate(curs)
+
+
+def lift_x0_mode(model, x0) -> int:
+    """Mode ``e * n_gears + (gear - 1)`` of an EXT-BWD initial state."""
+    ng = model.n_gears
+    return int(round(float(x0[1]))) * ng + int(np.argmax(np.asarray(x0)[2:2 + ng]))
+
+
+def _one_hot_points(model, x0, k, pm, cm, tau):
+    ng = model.n_gears
+    P = k.size
+    x = np.zeros((model.nx, P))
+    x[0] = x0[0]
+    x[1] = pm // ng
+    x[2 + pm % ng, np.arange(P)] = 1.0
+    u = np.zeros((model.nu, P))
+    u[0] = tau
+    u[1] = cm // ng
+    u[2 + cm % ng, np.arange(P)] = 1.0
+    return x, u
+
+
+def feasible_pairs(model, inputs, x0, k, pm, cm, p_model, engine_max_torque_nm, n_tau: int = 9) -> np.ndarray:
+    """Which pairs have a feasible point: the model's ``step`` at the one-hot pair, with its
+    transients, meets every margin but the SoC window at some engine torque (tau_eR = 0 and
+    ``n_tau - 1`` fractions of the gear's full-load torque when the engine is on), evaluated at
+    the initial SoC in one batched call.  This is the mode mask's test (:func:`.nlp_modes.mode_table`)
+    applied to transitions: a start at crawling speed whose slip loss the M/G cannot carry is
+    ruled out here, where the mode mask (without transients) allows both of its modes."""
+    ng = model.n_gears
+    on = cm >= ng
+    tmax = np.maximum(engine_max_torque_nm[cm % ng, k], 0.0)
+    fr = np.linspace(0.0, 1.0, n_tau)
+    idx = np.concatenate([np.arange(k.size)] + [np.flatnonzero(on)] * (n_tau - 1))
+    tau = np.concatenate([np.zeros(k.size)] + [f * tmax[on] for f in fr[1:]])
+    x, u = _one_hot_points(model, x0, k[idx], pm[idx], cm[idx], tau)
+    margins = model.evaluate(x, u, inputs.v[:, k[idx]], p_model)["margins"]
+    keep = [i for i, name in enumerate(MARGIN_NAMES) if name not in ("soc_min", "soc_max")]
+    ok_col = (margins[keep] >= -1e-9).all(axis=0)
+    ok = np.zeros(k.size, dtype=bool)
+    np.logical_or.at(ok, idx, ok_col)
+    # a step none of whose pairs passes keeps them all (the NLP then reports the infeasibility)
+    none = ~np.bincount(k, weights=ok, minlength=int(k.max()) + 1).astype(bool)
+    return ok | none[k]
+
+
+def transition_lift(model, inputs, valid: np.ndarray, x0: np.ndarray, lay, p_model,
+                    engine_max_torque_nm: np.ndarray | None = None) -> TransitionLift:
+    """The lifted transitions of a problem (module doc) for the NLP layout ``lay``.
+
+    The transient constants come from one batched evaluation of ``model.step`` at the one-hot
+    pairs with the model parameters ``p_model`` (its transient scales included).  With
+    ``engine_max_torque_nm`` (``ModeTable.engine_max_torque_nm``) pairs without a feasible point
+    are left out (:func:`feasible_pairs`).
+    """
+    n, ng = lay.n, lay.n_gears
+    k, pm, cm = transition_pairs(valid, _standstill(inputs, n), lift_x0_mode(model, x0))
+    if engine_max_torque_nm is not None:
+        keep = feasible_pairs(model, inputs, x0, k, pm, cm, p_model, engine_max_torque_nm)
+        k, pm, cm = k[keep], pm[keep], cm[keep]
+    P = k.size
+    # the transient terms do not depend on SoC or torque
+    x, u = _one_hot_points(model, x0, k, pm, cm, np.zeros(P))
+    out = model.evaluate(x, u, inputs.v[:, k], p_model)
+    r_c = np.asarray(out["r_c"]).ravel()
+    tau_tr = np.asarray(out["tau_transient_nm"]).ravel()
+
+    nw = lay.nw
+    iz = nw + np.arange(P)
+    en_col = 3 * n + np.arange(n)
+    g_col = 4 * n + np.arange(n)[None, :] * ng + np.arange(ng)[:, None]  # (ng, n)
+    rc_col = (4 + ng) * n + np.arange(n)
+    tt_col = (5 + ng) * n + np.arange(n)
+    flat = valid.reshape(2 * ng, n)
+    engine_ok = flat[ng:].any(axis=0)
+    gear_ok = (flat[:ng] | flat[ng:])
+    r_i, c_i, vals = [], [], []
+    row = 0
+
+    def add_row(zsel, var_col, coef=None):
+        nonlocal row
+        r_i.extend([row] * (zsel.size + 1))
+        c_i.extend(iz[zsel].tolist() + [var_col])
+        vals.extend((np.ones(zsel.size) if coef is None else coef[zsel]).tolist() + [-1.0])
+        row += 1
+
+    order = np.argsort(k, kind="stable")
+    bounds = np.searchsorted(k[order], np.arange(n + 1))
+    for s in range(n):
+        sel = order[bounds[s]:bounds[s + 1]]
+        if engine_ok[s]:
+            add_row(sel[cm[sel] >= ng], en_col[s])
+        for j in np.flatnonzero(gear_ok[:, s]):
+            add_row(sel[cm[sel] % ng == j], g_col[j, s])
+        if s >= 1:
+            if engine_ok[s - 1]:
+                add_row(sel[pm[sel] >= ng], en_col[s - 1])
+            # the last previous-gear row follows from the others and the two sums of weights
+            for j in np.flatnonzero(gear_ok[:, s - 1])[:-1]:
+                add_row(sel[pm[sel] % ng == j], g_col[j, s - 1])
+        # where every pair of the step has the same constant, the variable's bounds
+        # (:meth:`TransitionLift.transient_bounds`) fix it and the row would be empty
+        for const, col in ((r_c, rc_col[s]), (tau_tr / TAU_SCALE, tt_col[s])):
+            if sel.size and np.ptp(const[sel]) > 0.0:
+                add_row(sel[const[sel] != 0.0], col, const)
+    rows = sps.csr_matrix((vals, (r_i, c_i)), shape=(row, nw + P))
+    return TransitionLift(step=k, prev_mode=pm, mode=cm, r_c=r_c, tau_transient_nm=tau_tr, rows=rows,
+                          n_gears=ng)
+
+
+def _dm(a: sps.spmatrix) -> ca.DM:
+    a = sps.csc_matrix(a)
+    a.sort_indices()
+    sp = ca.Sparsity(a.shape[0], a.shape[1], a.indptr.tolist(), a.indices.tolist())
+    return ca.DM(sp, a.data.tolist())
+
+
+def with_lifted_transitions(built: BuiltOCP, lift: TransitionLift) -> BuiltOCP:
+    """``built`` (a relaxed NLP with ``lifted_transients``) plus the pair weights as variables
+    appended to ``w`` and ``lift.rows`` appended to ``g`` (= 0).  The stage derivatives are reused;
+    the new rows are constant and enter the Jacobian as they are."""
+    lay = built.layout
+    if not lay.lifted_transients:
+        raise ValueError("the NLP was not built with lifted_transients")
+    nw, nz = lay.nw, lift.n_pairs
+    m_main = built.lbg.size
+    A = _dm(lift.rows)
+    # the NLP's own f and g stay one SX graph, as for the other kinds
+    xs = ca.vertcat(built.nlp["x"], ca.SX.sym("z", nz))
+    nlp = {"x": xs, "p": built.nlp["p"], "f": built.nlp["f"],
+           "g": ca.vertcat(built.nlp["g"], ca.mtimes(ca.SX(A), xs))}
+    x = ca.MX.sym("x", nw + nz)
+    p = ca.MX.sym("p", built.nlp["p"].size1())
+    lbg = np.concatenate([built.lbg, np.zeros(A.size1())])
+    derivs = built.derivatives
+    if derivs is not None:
+        # IPOPT reads the gradient as a dense vector: a structurally sparse output would leave
+        # the pair entries of its buffer unwritten
+        fg, gr = derivs.grad_f.call([x[:nw], p], True, False)
+        grad_f = ca.Function("nlp_grad_f", [x, p], [fg, ca.densify(ca.vertcat(gr, ca.MX(nz, 1)))], ["x", "p"], ["f", "grad_f_x"])
+        gm, jm = derivs.jac_g.call([x[:nw], p], True, False)
+        jac = ca.vertcat(ca.horzcat(jm, ca.MX(m_main, nz)), ca.MX(A))
+        jac_g = ca.Function("nlp_jac_g", [x, p], [ca.vertcat(gm, ca.mtimes(A, x)), jac], ["x", "p"], ["g", "jac_g_x"])
+        lam_f = ca.MX.sym("lam_f")
+        lam_g = ca.MX.sym("lam_g", lbg.size)
+        hm, = derivs.hess_lag.call([x[:nw], p, lam_f, lam_g[:m_main]], True, False)
+        hess = ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [ca.diagcat(hm, ca.MX(nz, nz))],
+                           ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+        derivs = replace(derivs, grad_f=grad_f, jac_g=jac_g, hess_lag=hess)
+    ubg = np.concatenate([built.ubg, np.zeros(A.size1())])
+    return BuiltOCP(layout=lay, nlp=nlp, lbg=lbg, ubg=ubg, discrete=built.discrete + [False] * nz,
+                    build_s=built.build_s, n_g=built.n_g, derivatives=derivs)
+

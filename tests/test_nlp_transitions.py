@@ -1,0 +1,149 @@
+"""Lifted mode transitions of EXT-BWD's relaxation (phev_ocp.methods.nlp_transitions)."""
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from phev_ocp.methods.nlp_modes import mode_table
+from phev_ocp.methods.nlp_ocp import FUEL_SCALE, build_ocp
+from phev_ocp.methods.nlp_transitions import (lift_x0_mode, transition_lift, transition_pairs,
+                                              with_lifted_transitions)
+from phev_ocp.problem import load_problem, solve
+from phev_ocp.results import controls_matrix, rollout
+
+
+def _problem(solver, n, name="hdudds_ext_bwd", **sets):
+    return load_problem(f"problems/{name}.yaml", {"solver": solver, "horizon_steps": n, **sets})
+
+
+def _random_sequence(valid, standstill, x0_mode, rng):
+    """A random mode sequence through the mask that the standstill rule allows."""
+    _, ng, n = valid.shape
+    flat = valid.reshape(2 * ng, n)
+    modes, prev = [], x0_mode
+    for k in range(n):
+        options = np.flatnonzero(flat[:, k])
+        if standstill[k] and k + 1 < n and standstill[k + 1]:
+            options = options[options % ng == prev % ng]
+        prev = int(rng.choice(options))
+        modes.append(prev)
+    return np.array(modes)
+
+
+@given(st.data())
+@settings(max_examples=60, deadline=None)
+def test_every_allowed_sequence_has_its_pairs_and_pairs_join_masked_modes(data):
+    ng = 3
+    n = data.draw(st.integers(1, 8))
+    bits = data.draw(st.lists(st.booleans(), min_size=2 * ng * n, max_size=2 * ng * n))
+    valid = np.array(bits).reshape(2, ng, n)
+    valid[0, 0] = True  # some mode is always usable: engine off in gear 1, like at standstill
+    standstill = np.array(data.draw(st.lists(st.booleans(), min_size=n, max_size=n)))
+    valid[0][:, standstill] = True  # at rest every gear can be engaged with the engine off
+    x0_mode = data.draw(st.integers(0, 2 * ng - 1))
+    k, prev, cur = transition_pairs(valid, standstill, x0_mode)
+    flat = valid.reshape(2 * ng, n)
+    assert flat[cur, k].all()
+    assert np.all(np.where(k == 0, prev == x0_mode, flat[prev, np.maximum(k - 1, 0)]))
+    seq = _random_sequence(valid, standstill, x0_mode, np.random.default_rng(data.draw(st.integers(0, 99))))
+    before = np.concatenate([[x0_mode], seq[:-1]])
+    pairs = set(zip(k.tolist(), prev.tolist(), cur.tolist()))
+    assert all((s, before[s], seq[s]) in pairs for s in range(n))
+
+
+def _lifted(pr):
+    m, inp = pr.model, pr.inputs
+    n = inp.n_steps
+    table = mode_table(m, inp, pr.soc_initial, n)
+    b = build_ocp(m, n, "relaxed", lifted_transients=True)
+    lift = transition_lift(m, inp, table.valid, pr.x0(), b.layout, m.default_p())
+    return m, inp, n, table, b, lift, with_lifted_transitions(b, lift)
+
+
+def test_lifted_nlp_equals_the_full_model_at_one_hot_points():
+    """Along an integer mode sequence with its pair weights, the lifted relaxation's fuel and SoC
+    dynamics are the model's own, transients included, and every lifted row holds."""
+    pr = _problem("ipopt_relaxed", 45)  # hdudds: standstill for ~24 steps, then launch and shifts
+    m, inp, n, table, b, lift, bb = _lifted(pr)
+    x0 = pr.x0()
+    from phev_ocp.methods.nlp_transitions import _standstill
+    rng = np.random.default_rng(4)
+    modes = _random_sequence(table.valid, _standstill(inp, n), lift_x0_mode(m, x0), rng)
+    en, gear = modes // m.n_gears, modes % m.n_gears + 1
+    tau = en * rng.uniform(50, 500, n)
+    U = controls_matrix(m, tau, en, gear)
+    sim = rollout(m, inp, x0, U)
+    assert np.abs(sim["p_dyn_loss_w"]).max() > 0 and np.abs(sim["r_c"]).max() > 0  # transients occur
+    lay = b.layout
+    w = lay.pack_w(np.append(sim["x"][0, 1:], sim["x_final"][0]), tau, np.zeros(n), en, U[2:],
+                   r_c=sim["r_c"].ravel(), tau_transient_nm=sim["tau_transient_nm"].ravel())
+    z = lift.weights_of_sequence(en, gear, lift_x0_mode(m, x0))
+    assert z.sum() == n  # every step's pair exists
+    p = lay.pack_p(inp.v, x0, m.default_p(), engine_max_torque_nm=table.engine_max_torque_nm)
+    fg = ca.Function("fg", [bb.nlp["x"], bb.nlp["p"]], [bb.nlp["f"], bb.nlp["g"]])
+    f, g = (np.asarray(a).ravel() for a in fg(np.concatenate([w, z]), p))
+    assert f[0] * FUEL_SCALE == pytest.approx(sim["fuel_kg"].sum(), rel=1e-9)
+    assert np.abs(g[:b.n_g][0::b.n_g // n]).max() < 1e-8  # the model's SoC solves the dynamics
+    assert np.abs(g[b.n_g:]).max() < 1e-12  # marginals and transient definitions
+    # every margin row (the full-load row is convexified over gears) is the model's own NLP's
+    plain = build_ocp(m, n, "relaxed")
+    wp = plain.layout.pack_w(np.append(sim["x"][0, 1:], sim["x_final"][0]), tau, np.zeros(n), en, U[2:])
+    gp = np.asarray(ca.Function("g", [plain.nlp["x"], plain.nlp["p"]], [plain.nlp["g"]])(
+        wp, plain.layout.pack_p(inp.v, x0, m.default_p()))).ravel()
+    assert np.abs(g[:b.n_g] - gp).max() < 1e-9
+    # the same point with the transients dropped is a different (cheaper) problem: the
+    # comparison above does see them
+    sim0 = rollout(m, inp, x0, U, p=np.where(np.arange(m.default_p().size) > 0, 0.0, m.default_p()))
+    assert sim0["fuel_kg"].sum() != pytest.approx(sim["fuel_kg"].sum(), rel=1e-6)
+
+
+def test_lifted_derivatives_equal_casadi_ad():
+    pr = _problem("ipopt_relaxed", 30)
+    m, inp, n, table, b, lift, bb = _lifted(pr)
+    rng = np.random.default_rng(5)
+    nx = bb.nlp["x"].size1()
+    w = rng.uniform(0.05, 0.9, nx)
+    p = b.layout.pack_p(inp.v, pr.x0(), m.default_p(), engine_max_torque_nm=table.engine_max_torque_nm)
+    lam_g = rng.normal(size=bb.lbg.size)
+    x, pp = bb.nlp["x"], bb.nlp["p"]
+    lag = 0.7 * bb.nlp["f"] + ca.dot(ca.SX(lam_g), bb.nlp["g"])
+    ref = ca.Function("ref", [x, pp], [ca.gradient(bb.nlp["f"], x), ca.jacobian(bb.nlp["g"], x),
+                                       ca.triu(ca.hessian(lag, x)[0])])(w, p)
+    d = bb.derivatives
+    got = (d.grad_f(w, p)[1], d.jac_g(w, p)[1], d.hess_lag(w, p, 0.7, lam_g))
+    for a, r in zip(got, ref):
+        a, r = np.asarray(ca.densify(a)), np.asarray(ca.densify(r))
+        assert a.shape == r.shape
+        assert np.abs(a - r).max() <= 1e-9 * max(1.0, np.abs(r).max())
+    # IPOPT reads the gradient as dense: a sparse output would leave pair entries unwritten
+    assert d.grad_f.sparsity_out(1).is_dense()
+
+
+def test_lifted_relaxation_converges_below_dp_and_above_the_dropped_one():
+    n = 60
+    dp = solve(_problem("dp_paper", n, **{"solver.soc_levels": 1001}))
+    assert dp.status == "ok"
+    socf = dp.summary["soc_final"]
+    # DP's solution is feasible, so the pruning of pairs without a feasible point keeps its pairs
+    pr = _problem("ipopt_relaxed", n)
+    m, inp = pr.model, pr.inputs
+    table = mode_table(m, inp, pr.soc_initial, n)
+    lay = build_ocp(m, n, "relaxed", lifted_transients=True).layout
+    pruned = transition_lift(m, inp, table.valid, pr.x0(), lay, m.default_p(), table.engine_max_torque_nm)
+    full = transition_lift(m, inp, table.valid, pr.x0(), lay, m.default_p())
+    assert pruned.n_pairs < full.n_pairs
+    z = pruned.weights_of_sequence(dp.trajectory["engine_on"], dp.trajectory["gear"], lift_x0_mode(m, pr.x0()))
+    assert z.sum() == n
+    lifted = solve(_problem("ipopt_relaxed", n, soc_final=socf, **{"solver.warm_start": "dp",
+                                                                    "solver.relaxed_transients": "lifted"}))
+    assert lifted.status == "ok", lifted.message
+    assert lifted.metadata["relaxed_transients"] == "lifted"
+    assert lifted.metadata["transients_dropped"] is False
+    assert lifted.metadata["lifted_pairs"] > n
+    dropped = solve(_problem("ipopt_relaxed", n, soc_final=socf, **{"solver.warm_start": "dp",
+                                                                     "solver.relaxed_transients": "dropped"}))
+    assert dropped.status == "ok", dropped.message
+    # a bound on the full model, and one that sees what starts and shifts cost
+    assert dropped.summary["fuel_l"] < lifted.summary["fuel_l"] < dp.summary["fuel_l"]
