@@ -81,6 +81,17 @@ def test_lifted_nlp_equals_the_full_model_at_one_hot_points():
                    r_c=sim["r_c"].ravel(), tau_transient_nm=sim["tau_transient_nm"].ravel())
     z = lift.weights_of_sequence(en, gear, lift_x0_mode(m, x0))
     assert z.sum() == n  # every step's pair exists
+    # the standstill rule keeps only gear-keeping pairs there because every gear costs the same
+    # and nothing is transient: check that on the model at this cycle's standstill steps
+    still = np.flatnonzero(_standstill(inp, n))
+    cols = np.repeat(still, m.n_gears)
+    gears = np.tile(np.arange(1, m.n_gears + 1), still.size)
+    xs = np.zeros((m.nx, cols.size))
+    xs[0], xs[2 + (gears[::-1] - 1), np.arange(cols.size)] = 0.3, 1.0  # every previous gear too
+    at_rest = m.evaluate(xs, controls_matrix(m, np.zeros(cols.size), np.zeros(cols.size), gears),
+                         inp.v[:, cols])
+    assert still.size > 10
+    assert np.ptp(at_rest["p_batt_w"]) == 0 and np.abs(at_rest["tau_transient_nm"]).max() == 0
     p = lay.pack_p(inp.v, x0, m.default_p(), engine_max_torque_nm=table.engine_max_torque_nm)
     fg = ca.Function("fg", [bb.nlp["x"], bb.nlp["p"]], [bb.nlp["f"], bb.nlp["g"]])
     f, g = (np.asarray(a).ravel() for a in fg(np.concatenate([w, z]), p))

@@ -74,7 +74,8 @@ class TransitionLift:
             a, b = np.full(n, np.inf), np.full(n, -np.inf)
             np.minimum.at(a, self.step, vals)
             np.maximum.at(b, self.step, vals)
-            lo[name], hi[name] = a, b
+            empty = a > b  # a step without pairs: the NLP is infeasible there whatever the bound
+            lo[name], hi[name] = np.where(empty, 0.0, a), np.where(empty, 0.0, b)
         return lo, hi
 
     def weights_of_sequence(self, engine_on, gear, x0_mode: int) -> np.ndarray:
