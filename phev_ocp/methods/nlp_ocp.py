@@ -13,7 +13,10 @@ Decision variables (scaled), column ``k = 0 .. N-1`` is step ``k``:
   driveline sees; with the margin ``tau_req - tau_MG,min >= MG_MIN_BACKOFF_NM`` it replaces the
   model's brake-blending kink (docs/nlp.md, "Brakes as a variable"),
 * ``en[k]`` in [0, 1] and ``g[:, k]`` in [0, 1] with ``sum g = 1`` (kinds ``"relaxed"`` and
-  ``"minlp"``; for ``"fixed"`` they are parameters).
+  ``"minlp"``; for ``"fixed"`` they are parameters),
+* with ``lifted_transients`` (EXT-BWD's relaxation): ``r_c[k]`` and ``tau_transient[k] / TAU_SCALE``,
+  which replace the model's transient terms; :mod:`.nlp_transitions` appends the pair weights
+  and the linear rows that define them.
 
 For EXT-BWD the model's extra states (previous engine status and gear) are the previous
 step's controls (eq. 34), so they are substituted, not optimised: only SoC is a state.
