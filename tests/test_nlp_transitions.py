@@ -158,3 +158,10 @@ def test_lifted_relaxation_converges_below_dp_and_above_the_dropped_one():
     assert dropped.status == "ok", dropped.message
     # a bound on the full model, and one that sees what starts and shifts cost
     assert dropped.summary["fuel_l"] < lifted.summary["fuel_l"] < dp.summary["fuel_l"]
+    # the integer recovery runs on the lifted relaxation's costate
+    rounded = solve(_problem("nlp_rounded", n, soc_final=socf, **{"solver.warm_start": "dp",
+                                                                  "solver.relaxed_transients": "lifted"}))
+    assert rounded.status == "ok", rounded.message
+    assert rounded.metadata["rounding"]["price_source"] == "relaxed NLP multipliers"
+    assert set(np.unique(rounded.trajectory["engine_on"])) <= {0.0, 1.0}
+    assert dp.summary["fuel_l"] * 0.99 <= rounded.summary["fuel_l"] <= dp.summary["fuel_l"] * 1.03
