@@ -219,7 +219,8 @@ class _NLPBase:
 
     def _solve_relaxed(self, problem, kind="relaxed", plugin="ipopt", plugin_opts=None):
         m, inp, n, x0, table, U0, info = self._setup(problem)
-        treatment = self.options["relaxed_transients"] if (m.extended and kind == "relaxed") else "model"
+        # BWD has no transient terms; Bonmin's integers must be optimal for the model's own terms
+        treatment = (self.options["relaxed_transients"] if kind == "relaxed" else "model") if m.extended else None
         lifted = treatment == "lifted"
         drop_transients = treatment == "dropped"
         built = build_ocp(m, n, kind, perspective=self.options["perspective"],

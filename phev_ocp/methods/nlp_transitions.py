@@ -257,14 +257,14 @@ def with_lifted_transitions(built: BuiltOCP, lift: TransitionLift) -> BuiltOCP:
     if derivs is not None:
         # IPOPT reads the gradient as a dense vector: a structurally sparse output would leave
         # the pair entries of its buffer unwritten
-        fg, gr = derivs.grad_f.call([x[:nw], p], True, False)
+        fg, gr = derivs.grad_f(x[:nw], p)
         grad_f = ca.Function("nlp_grad_f", [x, p], [fg, ca.densify(ca.vertcat(gr, ca.MX(nz, 1)))], ["x", "p"], ["f", "grad_f_x"])
-        gm, jm = derivs.jac_g.call([x[:nw], p], True, False)
+        gm, jm = derivs.jac_g(x[:nw], p)
         jac = ca.vertcat(ca.horzcat(jm, ca.MX(m_main, nz)), ca.MX(A))
         jac_g = ca.Function("nlp_jac_g", [x, p], [ca.vertcat(gm, ca.mtimes(A, x)), jac], ["x", "p"], ["g", "jac_g_x"])
         lam_f = ca.MX.sym("lam_f")
         lam_g = ca.MX.sym("lam_g", lbg.size)
-        hm, = derivs.hess_lag.call([x[:nw], p, lam_f, lam_g[:m_main]], True, False)
+        hm = derivs.hess_lag(x[:nw], p, lam_f, lam_g[:m_main])
         hess = ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [ca.diagcat(hm, ca.MX(nz, nz))],
                            ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
         derivs = replace(derivs, grad_f=grad_f, jac_g=jac_g, hess_lag=hess)
