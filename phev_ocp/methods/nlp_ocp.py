@@ -95,6 +95,16 @@ class OCPLayout:
     def nw(self) -> int:
         return self.n * (3 + (1 + self.n_gears if self.integers_are_variables else 0) + self.n_transient)
 
+    def columns(self) -> dict[str, np.ndarray]:
+        """Positions in ``w`` of the per-step blocks ``engine_on`` (N), ``gear_w`` (ng x N) and,
+        with lifted transients, ``r_c`` and ``tau_transient`` (N each)."""
+        n, ng = self.n, self.n_gears
+        k = np.arange(n)
+        out = {"engine_on": 3 * n + k, "gear_w": 4 * n + k[None, :] * ng + np.arange(ng)[:, None]}
+        if self.lifted_transients:
+            out["r_c"], out["tau_transient"] = (4 + ng) * n + k, (5 + ng) * n + k
+        return out
+
     def split_w(self, w: np.ndarray) -> dict[str, np.ndarray]:
         """Unscaled blocks ``soc`` (N, end of step), ``tau_eR_nm`` (N), ``brake_w_nm`` (N, wheel
         brake torque), ``engine_on`` (N) and ``gear_w`` (ng x N); with lifted transients also

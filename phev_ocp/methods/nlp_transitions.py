@@ -188,10 +188,8 @@ def transition_lift(model, inputs, valid: np.ndarray, x0: np.ndarray, lay, p_mod
 
     nw = lay.nw
     iz = nw + np.arange(P)
-    en_col = 3 * n + np.arange(n)
-    g_col = 4 * n + np.arange(n)[None, :] * ng + np.arange(ng)[:, None]  # (ng, n)
-    rc_col = (4 + ng) * n + np.arange(n)
-    tt_col = (5 + ng) * n + np.arange(n)
+    cols = lay.columns()
+    en_col, g_col, rc_col, tt_col = cols["engine_on"], cols["gear_w"], cols["r_c"], cols["tau_transient"]
     flat = valid.reshape(2 * ng, n)
     engine_ok = flat[ng:].any(axis=0)
     gear_ok = (flat[:ng] | flat[ng:])
