@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from phev_ocp.methods.nlp_modes import mode_table
-from phev_ocp.methods.nlp_ocp import FUEL_SCALE, NLP_MARGINS, build_ocp
+from phev_ocp.methods.nlp_ocp import FUEL_SCALE, build_ocp
 from phev_ocp.methods.nlp_transitions import (lift_x0_mode, transition_lift, transition_pairs,
                                               with_lifted_transitions)
 from phev_ocp.problem import load_problem, solve
@@ -92,7 +92,7 @@ def test_lifted_nlp_equals_the_full_model_at_one_hot_points():
                          inp.v[:, cols])
     assert still.size > 10
     assert np.ptp(at_rest["p_batt_w"]) == 0 and np.abs(at_rest["tau_transient_nm"]).max() == 0
-    p = lay.pack_p(inp.v, x0, m.default_p(), modes=table)
+    p = lay.pack_p(inp.v, x0, m.default_p(), engine_max_torque_nm=table.engine_max_torque_nm)
     fg = ca.Function("fg", [bb.nlp["x"], bb.nlp["p"]], [bb.nlp["f"], bb.nlp["g"]])
     f, g = (np.asarray(a).ravel() for a in fg(np.concatenate([w, z]), p))
     assert f[0] * FUEL_SCALE == pytest.approx(sim["fuel_kg"].sum(), rel=1e-9)
@@ -103,16 +103,7 @@ def test_lifted_nlp_equals_the_full_model_at_one_hot_points():
     wp = plain.layout.pack_w(np.append(sim["x"][0, 1:], sim["x_final"][0]), tau, np.zeros(n), en, U[2:])
     gp = np.asarray(ca.Function("g", [plain.nlp["x"], plain.nlp["p"]], [plain.nlp["g"]])(
         wp, plain.layout.pack_p(inp.v, x0, m.default_p()))).ravel()
-    # the engine-speed rows are linear in (en, g) in the lifted relaxation: the model's own at
-    # engine on, and slack (where the model's product row is 0) with the engine off
-    per_step = b.n_g // n
-    speed = np.zeros(b.n_g, dtype=bool)
-    for name in ("engine_speed_min_radps", "engine_speed_max_radps"):
-        speed[1 + NLP_MARGINS.index(name)::per_step] = True
-    off = np.repeat(en == 0, per_step)
-    assert np.abs((g[:b.n_g] - gp)[~(speed & off)]).max() < 1e-9
-    assert g[:b.n_g][speed & off].min() >= 0 and np.abs(gp[speed & off]).max() == 0
-    assert (speed & ~off).sum() > 10 and (speed & off).sum() > 10
+    assert np.abs(g[:b.n_g] - gp).max() < 1e-9
     # the same point with the transients dropped is a different (cheaper) problem: the
     # comparison above does see them
     sim0 = rollout(m, inp, x0, U, p=np.where(np.arange(m.default_p().size) > 0, 0.0, m.default_p()))
@@ -125,7 +116,7 @@ def test_lifted_derivatives_equal_casadi_ad():
     rng = np.random.default_rng(5)
     nx = bb.nlp["x"].size1()
     w = rng.uniform(0.05, 0.9, nx)
-    p = b.layout.pack_p(inp.v, pr.x0(), m.default_p(), modes=table)
+    p = b.layout.pack_p(inp.v, pr.x0(), m.default_p(), engine_max_torque_nm=table.engine_max_torque_nm)
     lam_g = rng.normal(size=bb.lbg.size)
     x, pp = bb.nlp["x"], bb.nlp["p"]
     lag = 0.7 * bb.nlp["f"] + ca.dot(ca.SX(lam_g), bb.nlp["g"])

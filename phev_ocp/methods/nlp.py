@@ -259,7 +259,7 @@ class _NLPBase:
             names = [q[0] for q in m.signature.p]
             for nm in TRANSIENT_SCALES:
                 pm[names.index(nm)] = 0.0
-        p = lay.pack_p(inp.v, x0, pm, modes=table if lifted else None)
+        p = lay.pack_p(inp.v, x0, pm, engine_max_torque_nm=table.engine_max_torque_nm if lifted else None)
         t0 = time.perf_counter()
         with native_output_to_stderr(), built.progress(f"{self.method} {plugin} ({kind}, {n} steps)"):
             sol = solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg)

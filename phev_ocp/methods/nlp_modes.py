@@ -33,9 +33,6 @@ class ModeTable:
     engine_max_torque_nm : ndarray, shape (n_gears, N)
         The model's ``engine_torque_max_nm`` margin with the engine on at tau_eR = 0 in every
         gear, i.e. the full-load torque at that gear's speed.
-    engine_speed_margins_radps : ndarray, shape (2, n_gears, N)
-        The model's ``engine_speed_min_radps`` ([0]) and ``engine_speed_max_radps`` ([1])
-        margins with the engine on in every gear.
     """
 
     valid: np.ndarray
@@ -46,7 +43,6 @@ class ModeTable:
     e_batt_j: np.ndarray
     feasible: np.ndarray
     engine_max_torque_nm: np.ndarray
-    engine_speed_margins_radps: np.ndarray
 
     @property
     def gear_mask(self) -> np.ndarray:
@@ -83,9 +79,6 @@ def mode_table(model, inputs, soc0: float, n: int, n_tau: int = 9, tol: float = 
     on = ce == 1
     engine_max = np.zeros((ng, n))
     engine_max[cg[on] - 1, ck[on]] = tmax_margin[on]
-    engine_speed = np.zeros((2, ng, n))
-    for i, name in enumerate(("engine_speed_min_radps", "engine_speed_max_radps")):
-        engine_speed[i, cg[on] - 1, ck[on]] = out0["margins"][MARGIN_NAMES.index(name)][on]
     # pass 2: engine-on candidates at fractions of full load
     fr = np.linspace(0.0, 1.0, n_tau)[1:]
     k2 = np.tile(ck[on], fr.size)
@@ -111,7 +104,7 @@ def mode_table(model, inputs, soc0: float, n: int, n_tau: int = 9, tol: float = 
     np.logical_or.at(valid, (E.astype(int), G - 1, K), feas)
     return ModeTable(valid=valid, tau=arr(T), en=arr(E), gear=arr(G).astype(int),
                      fuel_kg=arr(fuel), e_batt_j=arr(pb * td), feasible=arr(feas),
-                     engine_max_torque_nm=engine_max, engine_speed_margins_radps=engine_speed)
+                     engine_max_torque_nm=engine_max)
 
 
 def _eval(model, soc0, tau, en, gear, v):

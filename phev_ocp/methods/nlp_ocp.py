@@ -65,21 +65,6 @@ BOUND_MARGINS = ("soc_min", "soc_max", "engine_torque_min_nm")
 NLP_MARGINS = tuple(m for m in MARGIN_NAMES if m not in BOUND_MARGINS)
 
 
-def lifted_step_parameters(modes, n: int) -> np.ndarray:
-    """Per-step gear tables of the lifted relaxation's convexified rows, shape (3 n_gears + 2, n).
-
-    Rows: the engine's full-load torque in every gear (``ModeTable.engine_max_torque_nm``), the
-    engine-speed margins at engine on in every gear (``ModeTable.engine_speed_margins_radps``,
-    min then max), and the two speed margins' lowest value over the step's usable gears (at
-    most 0), which the rows give up while the engine is off (:func:`_stage_expressions`).
-    """
-    speed = np.asarray(modes.engine_speed_margins_radps, float)[:, :, :n]
-    usable = np.asarray(modes.gear_mask)[:, :n]
-    floor = np.minimum(np.where(usable[None], speed, np.inf).min(axis=1), 0.0)
-    floor = np.where(np.isfinite(floor), floor, 0.0)  # a step without a usable gear
-    return np.vstack([np.asarray(modes.engine_max_torque_nm, float)[:, :n], speed[0], speed[1], floor])
-
-
 @dataclass
 class OCPLayout:
     """Positions of the variable blocks in the NLP vector ``w`` and of the parameter blocks."""
@@ -103,8 +88,8 @@ class OCPLayout:
     @property
     def nv(self) -> int:
         """Per-step entries of the external-input block of ``p``: the model's ``v`` and, for the
-        lifted relaxation, the gear tables of its convexified rows (:func:`lifted_step_parameters`)."""
-        return 3 + (3 * self.n_gears + 2 if self.lifted_transients else 0)
+        lifted relaxation, the full-load torque of every gear at that step."""
+        return 3 + (self.n_gears if self.lifted_transients else 0)
 
     @property
     def nw(self) -> int:
@@ -146,13 +131,12 @@ class OCPLayout:
                       np.broadcast_to(np.asarray(tau_transient_nm, float).ravel(), (self.n,)) / TAU_SCALE]
         return np.concatenate(parts)
 
-    def pack_p(self, v, x0, p_model, engine_on=None, gear_w=None, modes=None) -> np.ndarray:
-        """The parameter vector; ``modes`` (the lifted relaxation only) is the problem's
-        :class:`.nlp_modes.ModeTable`, whose gear tables the convexified rows read
-        (:func:`lifted_step_parameters`)."""
+    def pack_p(self, v, x0, p_model, engine_on=None, gear_w=None, engine_max_torque_nm=None) -> np.ndarray:
+        """The parameter vector; ``engine_max_torque_nm`` (n_gears x N, the lifted relaxation
+        only) is the engine's full-load torque in every gear at every step."""
         vb = np.asarray(v, float)[:3, :self.n]
         if self.lifted_transients:
-            vb = np.vstack([vb, lifted_step_parameters(modes, self.n)])
+            vb = np.vstack([vb, np.asarray(engine_max_torque_nm, float)[:, :self.n]])
         parts = [vb.T.ravel(), np.asarray(x0, float).ravel(),
                  np.asarray(p_model, float).ravel()]
         if not self.integers_are_variables:
@@ -296,7 +280,7 @@ def _stage_expressions(model, kind, perspective, tau_regularization, step=None, 
     integers_var = kind != "fixed"
     zp = ca.SX.sym("zp", 2 + ng)
     z = ca.SX.sym("z", 4 + ng + (2 if lifted_transients else 0))
-    vk = ca.SX.sym("v", 3 + (3 * ng + 2 if lifted_transients else 0))
+    vk = ca.SX.sym("v", 3 + (ng if lifted_transients else 0))
     pm = ca.SX.sym("pm", len(model.signature.p))
     soc_start, en_prev, g_prev = zp[0], zp[1], zp[2:]
     soc, tau, brk, en, g = z[0], z[1], z[2], z[3], z[4:4 + ng]
@@ -319,19 +303,9 @@ def _stage_expressions(model, kind, perspective, tau_regularization, step=None, 
                 # speed, whose corners stall IPOPT (docs/nlp.md, "Lifted transitions").  The
                 # model's margin is tau_e,max(omega) - tau_eR at engine on, so both agree at
                 # one-hot gears (tested).
-                rows.append(ca.dot(g, vk[3:3 + ng]) - tau * TAU_SCALE)
+                rows.append(ca.dot(g, vk[3:]) - tau * TAU_SCALE)
             elif name == "engine_torque_max_nm":
                 rows.append(res_on["margins"][i])
-            elif name in ("engine_speed_min_radps", "engine_speed_max_radps") and lifted_transients:
-                # linear in (en, g): each gear's margin at engine on, weighted by the gear weights,
-                # given up by its lowest value over the usable gears as the engine goes off.  The
-                # model's en * margin(contracted speed) is bilinear and degenerate at en = 0 (the
-                # bound en >= 0 and the row are both active there); on manhattan it held IPOPT at
-                # a non-stationary point with the Hessian regularized by 1e2 for hundreds of
-                # iterations.  At integer points both are feasible exactly together.
-                j = 0 if name == "engine_speed_min_radps" else 1
-                table = vk[3 + ng * (1 + j):3 + ng * (2 + j)]
-                rows.append(ca.dot(g, table) - (1 - en) * vk[3 + 3 * ng + j])
             elif name in ("engine_speed_min_radps", "engine_speed_max_radps"):
                 rows.append(en * res_on["margins"][i])
             else:
