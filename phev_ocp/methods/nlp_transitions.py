@@ -141,21 +141,32 @@ def _one_hot_points(model, x0, k, pm, cm, tau):
     return x, u
 
 
-def feasible_pairs(model, inputs, x0, k, pm, cm, p_model, engine_max_torque_nm, n_tau: int = 9) -> np.ndarray:
+def _at_zero_torque(model, inputs, x0, k, pm, cm, p_model) -> dict:
+    """The model's outputs at the one-hot pairs with tau_eR = 0, in one batched call."""
+    x, u = _one_hot_points(model, x0, k, pm, cm, np.zeros(k.size))
+    return model.evaluate(x, u, inputs.v[:, k], p_model)
+
+
+def feasible_pairs(model, inputs, x0, k, pm, cm, p_model, engine_max_torque_nm, n_tau: int = 9,
+                   at_zero_torque: dict | None = None) -> np.ndarray:
     """Which pairs have a feasible point: the model's ``step`` at the one-hot pair, with its
     transients, meets every margin but the SoC window at some engine torque (tau_eR = 0 and
     ``n_tau - 1`` fractions of the gear's full-load torque when the engine is on), evaluated at
-    the initial SoC in one batched call.  This is the mode mask's test (:func:`.nlp_modes.mode_table`)
+    the initial SoC in batched calls.  This is the mode mask's test (:func:`.nlp_modes.mode_table`)
     applied to transitions: a start at crawling speed whose slip loss the M/G cannot carry is
-    ruled out here, where the mode mask (without transients) allows both of its modes."""
+    ruled out here, where the mode mask (without transients) allows both of its modes.
+    ``at_zero_torque`` reuses the tau_eR = 0 outputs of the same pairs if the caller has them."""
     ng = model.n_gears
     on = cm >= ng
+    if at_zero_torque is None:
+        at_zero_torque = _at_zero_torque(model, inputs, x0, k, pm, cm, p_model)
     tmax = np.maximum(engine_max_torque_nm[cm % ng, k], 0.0)
-    fr = np.linspace(0.0, 1.0, n_tau)
-    idx = np.concatenate([np.arange(k.size)] + [np.flatnonzero(on)] * (n_tau - 1))
-    tau = np.concatenate([np.zeros(k.size)] + [f * tmax[on] for f in fr[1:]])
+    fr = np.linspace(0.0, 1.0, n_tau)[1:]
+    idx = np.concatenate([np.flatnonzero(on)] * fr.size)
+    tau = np.concatenate([f * tmax[on] for f in fr])
     x, u = _one_hot_points(model, x0, k[idx], pm[idx], cm[idx], tau)
-    margins = model.evaluate(x, u, inputs.v[:, k[idx]], p_model)["margins"]
+    margins = np.hstack([at_zero_torque["margins"], model.evaluate(x, u, inputs.v[:, k[idx]], p_model)["margins"]])
+    idx = np.concatenate([np.arange(k.size), idx])
     keep = [i for i, name in enumerate(MARGIN_NAMES) if name not in ("soc_min", "soc_max")]
     ok_col = (margins[keep] >= -1e-9).all(axis=0)
     ok = np.zeros(k.size, dtype=bool)
@@ -176,15 +187,14 @@ def transition_lift(model, inputs, valid: np.ndarray, x0: np.ndarray, lay, p_mod
     """
     n, ng = lay.n, lay.n_gears
     k, pm, cm = transition_pairs(valid, _standstill(inputs, n), lift_x0_mode(model, x0))
-    if engine_max_torque_nm is not None:
-        keep = feasible_pairs(model, inputs, x0, k, pm, cm, p_model, engine_max_torque_nm)
-        k, pm, cm = k[keep], pm[keep], cm[keep]
-    P = k.size
-    # the transient terms do not depend on SoC or torque
-    x, u = _one_hot_points(model, x0, k, pm, cm, np.zeros(P))
-    out = model.evaluate(x, u, inputs.v[:, k], p_model)
+    # the transient terms do not depend on SoC or torque: the tau_eR = 0 outputs give them
+    out = _at_zero_torque(model, inputs, x0, k, pm, cm, p_model)
     r_c = np.asarray(out["r_c"]).ravel()
     tau_tr = np.asarray(out["tau_transient_nm"]).ravel()
+    if engine_max_torque_nm is not None:
+        keep = feasible_pairs(model, inputs, x0, k, pm, cm, p_model, engine_max_torque_nm, at_zero_torque=out)
+        k, pm, cm, r_c, tau_tr = k[keep], pm[keep], cm[keep], r_c[keep], tau_tr[keep]
+    P = k.size
 
     nw = lay.nw
     iz = nw + np.arange(P)
