@@ -7,9 +7,9 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from phev_ocp.methods.nlp_modes import mode_table
-from phev_ocp.methods.nlp_ocp import FUEL_SCALE, build_ocp
-from phev_ocp.methods.nlp_transitions import (lift_x0_mode, transition_lift, transition_pairs,
-                                              with_lifted_transitions)
+from phev_ocp.methods.nlp_ocp import FUEL_SCALE, NLP_MARGINS, build_ocp
+from phev_ocp.methods.nlp_transitions import (lift_x0_mode, live_modes, speed_rows_needed, transition_lift,
+                                              transition_pairs, with_lifted_transitions)
 from phev_ocp.problem import load_problem, solve
 from phev_ocp.results import controls_matrix, rollout
 
@@ -104,6 +104,17 @@ def test_lifted_nlp_equals_the_full_model_at_one_hot_points():
     gp = np.asarray(ca.Function("g", [plain.nlp["x"], plain.nlp["p"]], [plain.nlp["g"]])(
         wp, plain.layout.pack_p(inp.v, x0, m.default_p()))).ravel()
     assert np.abs(g[:b.n_g] - gp).max() < 1e-9
+    assert lift.live[en, gear - 1, np.arange(n)].all()
+    # where the engine-speed rows are switched off they are the inactive constant 1 (scaled)
+    need = speed_rows_needed(lift.live)
+    assert 0 < need.sum() < n
+    p_off = lay.pack_p(inp.v, x0, m.default_p(), engine_max_torque_nm=table.engine_max_torque_nm, speed_rows=need)
+    g_off = np.asarray(fg(np.concatenate([w, z]), p_off)[1]).ravel()[:b.n_g].reshape(n, -1)
+    speed = [1 + NLP_MARGINS.index(nm) for nm in ("engine_speed_min_radps", "engine_speed_max_radps")]
+    assert np.array_equal(g_off[~need][:, speed], np.ones(((~need).sum(), 2)))
+    assert np.abs(g_off[need] - gp.reshape(n, -1)[need]).max() < 1e-9
+    other = np.setdiff1d(np.arange(g_off.shape[1]), speed)
+    assert np.abs(g_off[:, other] - gp.reshape(n, -1)[:, other]).max() < 1e-9
     # the same point with the transients dropped is a different (cheaper) problem: the
     # comparison above does see them
     sim0 = rollout(m, inp, x0, U, p=np.where(np.arange(m.default_p().size) > 0, 0.0, m.default_p()))
@@ -165,3 +176,35 @@ def test_lifted_relaxation_converges_below_dp_and_above_the_dropped_one():
     assert rounded.metadata["rounding"]["price_source"] == "relaxed NLP multipliers"
     assert set(np.unique(rounded.trajectory["engine_on"])) <= {0.0, 1.0}
     assert dp.summary["fuel_l"] * 0.99 <= rounded.summary["fuel_l"] <= dp.summary["fuel_l"] * 1.03
+
+
+@given(st.data())
+@settings(max_examples=60, deadline=None)
+def test_live_modes_have_a_pair_in_and_out_and_keep_every_sequence_through_the_pairs(data):
+    ng = 2
+    n = data.draw(st.integers(1, 7))
+    valid = np.array(data.draw(st.lists(st.booleans(), min_size=2 * ng * n, max_size=2 * ng * n))).reshape(2, ng, n)
+    x0_mode = data.draw(st.integers(0, 2 * ng - 1))
+    k, pm, cm = transition_pairs(valid, np.zeros(n, dtype=bool), x0_mode)
+    drop = np.array(data.draw(st.lists(st.booleans(), min_size=k.size, max_size=k.size)), dtype=bool)
+    k, pm, cm = k[~drop], pm[~drop], cm[~drop]  # pairs that failed the feasibility test
+    live, keep = live_modes(valid, k, pm, cm)
+    flat, lf = valid.reshape(2 * ng, n), live.reshape(2 * ng, n)
+    assert (lf <= flat).all()
+    kk, pp, cc = k[keep], pm[keep], cm[keep]
+    assert lf[cc, kk].all() and np.where(kk > 0, lf[pp, np.maximum(kk - 1, 0)], True).all()
+    for s in range(n):
+        for mode in np.flatnonzero(lf[:, s]):
+            assert ((kk == s) & (cc == mode)).any()
+            assert s == n - 1 or ((kk == s + 1) & (pp == mode)).any()
+    # a mode sequence whose every pair survived the feasibility test uses live modes only
+    pairs = set(zip(k.tolist(), pm.tolist(), cm.tolist()))
+    seq, prev = [], x0_mode
+    for s in range(n):
+        nxt = [c for (a, b, c) in pairs if a == s and b == prev]
+        if not nxt:
+            break
+        prev = nxt[0]
+        seq.append(prev)
+    if len(seq) == n:
+        assert lf[seq, np.arange(n)].all()

@@ -48,7 +48,7 @@ from .nlp_modes import ecms_warm_start, mode_table
 from .nlp_ocp import FUEL_SCALE, SOC_EQ_SCALE, build_ocp
 from .nlp_sequence import soc_targeting_lambda
 from .nlp_rounding import round_modes
-from .nlp_transitions import lift_x0_mode, transition_lift, with_lifted_transitions
+from .nlp_transitions import lift_x0_mode, speed_rows_needed, transition_lift, with_lifted_transitions
 
 RELAXED_TRANSIENTS = ("lifted", "dropped", "model")
 DEFAULT_IPOPT = {"print_level": 0, "sb": "yes", "max_iter": 3000, "tol": 1e-6, "mu_strategy": "monotone"}
@@ -243,8 +243,11 @@ class _NLPBase:
                         lift_s=time.perf_counter() - t_lift)
         w0 = lay.pack_w(soc_traj, U0[0], b0, U0[1], U0[2:], **transient0)
         lbx = lay.pack_w(lo, np.zeros(n), np.zeros(n), np.zeros(n), np.zeros((m.n_gears, n)), **transient_lo)
-        ubx = lay.pack_w(hi, np.full(n, TAU_UB_NM), bub, table.engine_mask.astype(float),
-                         table.gear_mask.astype(float), **transient_hi)
+        # the lifted NLP's mask: the modes its pairs join (a mode without a pair has weight 0)
+        engine_ub, gear_ub = ((lift.live[1].any(axis=0), lift.live.any(axis=0)) if lifted
+                              else (table.engine_mask, table.gear_mask))
+        ubx = lay.pack_w(hi, np.full(n, TAU_UB_NM), bub, engine_ub.astype(float), gear_ub.astype(float),
+                         **transient_hi)
         lbx[n - 1] = ubx[n - 1] = problem.soc_final
         if lifted:
             w0, lbx, ubx = (np.concatenate([w0, z0]), np.concatenate([lbx, np.zeros(lift.n_pairs)]),
@@ -259,7 +262,8 @@ class _NLPBase:
             names = [q[0] for q in m.signature.p]
             for nm in TRANSIENT_SCALES:
                 pm[names.index(nm)] = 0.0
-        p = lay.pack_p(inp.v, x0, pm, engine_max_torque_nm=table.engine_max_torque_nm if lifted else None)
+        p = lay.pack_p(inp.v, x0, pm, engine_max_torque_nm=table.engine_max_torque_nm if lifted else None,
+                       speed_rows=speed_rows_needed(lift.live) if lifted else None)
         t0 = time.perf_counter()
         with native_output_to_stderr(), built.progress(f"{self.method} {plugin} ({kind}, {n} steps)"):
             sol = solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg)

@@ -88,8 +88,9 @@ class OCPLayout:
     @property
     def nv(self) -> int:
         """Per-step entries of the external-input block of ``p``: the model's ``v`` and, for the
-        lifted relaxation, the full-load torque of every gear at that step."""
-        return 3 + (self.n_gears if self.lifted_transients else 0)
+        lifted relaxation, the full-load torque of every gear at that step and the engine-speed
+        rows' switch."""
+        return 3 + (self.n_gears + 1 if self.lifted_transients else 0)
 
     @property
     def nw(self) -> int:
@@ -131,12 +132,15 @@ class OCPLayout:
                       np.broadcast_to(np.asarray(tau_transient_nm, float).ravel(), (self.n,)) / TAU_SCALE]
         return np.concatenate(parts)
 
-    def pack_p(self, v, x0, p_model, engine_on=None, gear_w=None, engine_max_torque_nm=None) -> np.ndarray:
-        """The parameter vector; ``engine_max_torque_nm`` (n_gears x N, the lifted relaxation
-        only) is the engine's full-load torque in every gear at every step."""
+    def pack_p(self, v, x0, p_model, engine_on=None, gear_w=None, engine_max_torque_nm=None,
+               speed_rows=None) -> np.ndarray:
+        """The parameter vector.  The lifted relaxation only: ``engine_max_torque_nm`` (n_gears x
+        N) is the engine's full-load torque in every gear at every step, ``speed_rows`` (N, default
+        all true) where the engine-speed rows apply (:func:`speed_rows_needed`)."""
         vb = np.asarray(v, float)[:3, :self.n]
         if self.lifted_transients:
-            vb = np.vstack([vb, np.asarray(engine_max_torque_nm, float)[:, :self.n]])
+            keep = np.ones(self.n) if speed_rows is None else np.asarray(speed_rows, float)[:self.n]
+            vb = np.vstack([vb, np.asarray(engine_max_torque_nm, float)[:, :self.n], keep[None, :]])
         parts = [vb.T.ravel(), np.asarray(x0, float).ravel(),
                  np.asarray(p_model, float).ravel()]
         if not self.integers_are_variables:
@@ -280,7 +284,7 @@ def _stage_expressions(model, kind, perspective, tau_regularization, step=None, 
     integers_var = kind != "fixed"
     zp = ca.SX.sym("zp", 2 + ng)
     z = ca.SX.sym("z", 4 + ng + (2 if lifted_transients else 0))
-    vk = ca.SX.sym("v", 3 + (ng if lifted_transients else 0))
+    vk = ca.SX.sym("v", 3 + (ng + 1 if lifted_transients else 0))
     pm = ca.SX.sym("pm", len(model.signature.p))
     soc_start, en_prev, g_prev = zp[0], zp[1], zp[2:]
     soc, tau, brk, en, g = z[0], z[1], z[2], z[3], z[4:4 + ng]
@@ -303,9 +307,15 @@ def _stage_expressions(model, kind, perspective, tau_regularization, step=None, 
                 # speed, whose corners stall IPOPT (docs/nlp.md, "Lifted transitions").  The
                 # model's margin is tau_e,max(omega) - tau_eR at engine on, so both agree at
                 # one-hot gears (tested).
-                rows.append(ca.dot(g, vk[3:]) - tau * TAU_SCALE)
+                rows.append(ca.dot(g, vk[3:3 + ng]) - tau * TAU_SCALE)
             elif name == "engine_torque_max_nm":
                 rows.append(res_on["margins"][i])
+            elif name in ("engine_speed_min_radps", "engine_speed_max_radps") and lifted_transients:
+                # only where a gear mix could leave the engine's speed range (a parameter of
+                # the step, :func:`speed_rows_needed`); elsewhere the row is the constant 1
+                # (scaled): inactive, instead of 0 >= 0 or a redundant row at en = 0
+                keep = vk[3 + ng]
+                rows.append(keep * en * res_on["margins"][i] + (1 - keep) * MARGIN_SCALES[name])
             elif name in ("engine_speed_min_radps", "engine_speed_max_radps"):
                 rows.append(en * res_on["margins"][i])
             else:

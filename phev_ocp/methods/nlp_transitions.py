@@ -51,6 +51,8 @@ class TransitionLift:
     rows : scipy.sparse.csr_matrix
         Linear equality rows ``rows @ [w; z] = 0`` (marginals and the two definitions).
     n_gears : int
+    live : ndarray of bool, shape (2, n_gears, N)
+        The modes the pairs join (:func:`live_modes`): the mode mask of the lifted NLP.
     """
 
     step: np.ndarray
@@ -60,6 +62,7 @@ class TransitionLift:
     tau_transient_nm: np.ndarray
     rows: sps.csr_matrix
     n_gears: int
+    live: np.ndarray
 
     @property
     def n_pairs(self) -> int:
@@ -176,6 +179,50 @@ def feasible_pairs(model, inputs, x0, k, pm, cm, p_model, engine_max_torque_nm, 
     return ok | none[k]
 
 
+def live_modes(valid: np.ndarray, k, pm, cm) -> tuple[np.ndarray, np.ndarray]:
+    """The masked modes that a mode sequence through the pairs can use, and the pairs between them.
+
+    A mode of step s with no pair into it (from a usable mode of step s - 1) or, before the last
+    step, none out of it has weight 0 in every feasible point, so its marginal row would pin the
+    gear weight at its bound 0 with no pair weight in it: a degenerate vertex on which IPOPT
+    stalls (docs/nlp.md, "Second pass").  Such modes leave the mask (and their pairs the lift),
+    until every remaining mode has a pair in and out.
+
+    Returns
+    -------
+    live : ndarray of bool, shape (2, n_gears, N)
+        The mask ``valid`` without those modes.
+    keep : ndarray of bool, shape (P,)
+        The pairs between live modes.
+    """
+    _, ng, n = valid.shape
+    flat = valid.reshape(2 * ng, n).copy()
+    later = k >= 1
+    while True:
+        keep = flat[cm, k] & np.where(later, flat[pm, np.maximum(k - 1, 0)], True)
+        has_in = np.zeros_like(flat)
+        has_in[cm[keep], k[keep]] = True
+        has_out = np.zeros_like(flat)
+        has_out[:, n - 1] = True
+        has_out[pm[keep & later], k[keep & later] - 1] = True
+        live = flat & has_in & has_out
+        if (live == flat).all():
+            return live.reshape(2, ng, n), keep
+        flat = live
+
+
+def speed_rows_needed(live: np.ndarray) -> np.ndarray:
+    """Steps at which the relaxation's engine-speed rows ``en * (omega_e - limit) >= 0`` can bind.
+
+    A mix of gears that are all usable with the engine on keeps the engine speed inside its
+    range, so the rows only matter at a step with a usable gear the engine cannot run in (a
+    gear usable with the engine off only), and only if the engine may be on there.  Elsewhere
+    they are redundant, or ``0 >= 0`` where the engine must be off: both degenerate rows on
+    which IPOPT stalls (docs/nlp.md)."""
+    on = live[1]
+    return on.any(axis=0) & (live.any(axis=0) & ~on).any(axis=0)
+
+
 def transition_lift(model, inputs, valid: np.ndarray, x0: np.ndarray, lay, p_model,
                     engine_max_torque_nm: np.ndarray | None = None) -> TransitionLift:
     """The lifted transitions of a problem (module doc) for the NLP layout ``lay``.
@@ -194,15 +241,16 @@ def transition_lift(model, inputs, valid: np.ndarray, x0: np.ndarray, lay, p_mod
     if engine_max_torque_nm is not None:
         keep = feasible_pairs(model, inputs, x0, k, pm, cm, p_model, engine_max_torque_nm, at_zero_torque=out)
         k, pm, cm, r_c, tau_tr = k[keep], pm[keep], cm[keep], r_c[keep], tau_tr[keep]
+    live, keep = live_modes(valid, k, pm, cm)
+    k, pm, cm, r_c, tau_tr = k[keep], pm[keep], cm[keep], r_c[keep], tau_tr[keep]
     P = k.size
 
     nw = lay.nw
     iz = nw + np.arange(P)
     cols = lay.columns()
     en_col, g_col, rc_col, tt_col = cols["engine_on"], cols["gear_w"], cols["r_c"], cols["tau_transient"]
-    flat = valid.reshape(2 * ng, n)
-    engine_ok = flat[ng:].any(axis=0)
-    gear_ok = (flat[:ng] | flat[ng:])
+    engine_ok = live[1].any(axis=0)
+    gear_ok = live.any(axis=0)
     r_i, c_i, vals = [], [], []
     row = 0
 
@@ -234,7 +282,7 @@ def transition_lift(model, inputs, valid: np.ndarray, x0: np.ndarray, lay, p_mod
                 add_row(sel[const[sel] != 0.0], col, const)
     rows = sps.csr_matrix((vals, (r_i, c_i)), shape=(row, nw + P))
     return TransitionLift(step=k, prev_mode=pm, mode=cm, r_c=r_c, tau_transient_nm=tau_tr, rows=rows,
-                          n_gears=ng)
+                          n_gears=ng, live=live)
 
 
 def _dm(a: sps.spmatrix) -> ca.DM:
