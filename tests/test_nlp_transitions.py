@@ -180,7 +180,7 @@ def test_lifted_relaxation_converges_below_dp_and_above_the_dropped_one():
 
 @given(st.data())
 @settings(max_examples=60, deadline=None)
-def test_live_modes_have_a_pair_in_and_out_and_keep_every_sequence_through_the_pairs(data):
+def test_live_modes_are_the_modes_on_a_sequence_through_the_pairs(data):
     ng = 2
     n = data.draw(st.integers(1, 7))
     valid = np.array(data.draw(st.lists(st.booleans(), min_size=2 * ng * n, max_size=2 * ng * n))).reshape(2, ng, n)
@@ -197,14 +197,15 @@ def test_live_modes_have_a_pair_in_and_out_and_keep_every_sequence_through_the_p
         for mode in np.flatnonzero(lf[:, s]):
             assert ((kk == s) & (cc == mode)).any()
             assert s == n - 1 or ((kk == s + 1) & (pp == mode)).any()
-    # a mode sequence whose every pair survived the feasibility test uses live modes only
+    # live = on some complete mode sequence through the surviving pairs (reachability both ways)
     pairs = set(zip(k.tolist(), pm.tolist(), cm.tolist()))
-    seq, prev = [], x0_mode
+    fwd = [{c for (a, b, c) in pairs if a == 0 and b == x0_mode}]
+    for s in range(1, n):
+        fwd.append({c for (a, b, c) in pairs if a == s and b in fwd[-1]})
+    bwd = [set(range(2 * ng))]
+    for s in range(n - 1, 0, -1):
+        bwd.insert(0, {b for (a, b, c) in pairs if a == s and c in bwd[0]})
+    on_path = np.zeros_like(flat)
     for s in range(n):
-        nxt = [c for (a, b, c) in pairs if a == s and b == prev]
-        if not nxt:
-            break
-        prev = nxt[0]
-        seq.append(prev)
-    if len(seq) == n:
-        assert lf[seq, np.arange(n)].all()
+        on_path[list(fwd[s] & bwd[s]), s] = True
+    assert np.array_equal(lf, on_path)
