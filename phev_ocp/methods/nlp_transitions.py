@@ -24,7 +24,8 @@ is BWD's plus those two inputs, and the stage derivatives stay compiled (:mod:`.
 Pairs are those between modes of the mode mask (:class:`.nlp_modes.ModeTable`).  At a
 standstill step (wheel at rest at both ends of the step, no wheel torque) every gear costs the
 same and no transient arises, so only gear-keeping pairs are kept there, except at the last
-step of a standstill, where every gear may be entered.
+step of a standstill, where every gear may be entered.  Modes that no pair enters or leaves
+leave the mask (:func:`live_modes`).
 """
 from __future__ import annotations
 
@@ -185,7 +186,7 @@ def live_modes(valid: np.ndarray, k, pm, cm) -> tuple[np.ndarray, np.ndarray]:
     A mode of step s with no pair into it (from a usable mode of step s - 1) or, before the last
     step, none out of it has weight 0 in every feasible point, so its marginal row would pin the
     gear weight at its bound 0 with no pair weight in it: a degenerate vertex on which IPOPT
-    stalls (docs/nlp.md, "Second pass").  Such modes leave the mask (and their pairs the lift),
+    stalls (docs/nlp.md, "Second pass" and "Third pass").  Such modes leave the mask (and their pairs the lift),
     until every remaining mode has a pair in and out.
 
     Returns
