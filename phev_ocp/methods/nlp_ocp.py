@@ -136,7 +136,7 @@ class OCPLayout:
                speed_rows=None) -> np.ndarray:
         """The parameter vector.  The lifted relaxation only: ``engine_max_torque_nm`` (n_gears x
         N) is the engine's full-load torque in every gear at every step, ``speed_rows`` (N, default
-        all true) where the engine-speed rows apply (:func:`speed_rows_needed`)."""
+        all true) where the engine-speed rows apply (:func:`.nlp_transitions.speed_rows_needed`)."""
         vb = np.asarray(v, float)[:3, :self.n]
         if self.lifted_transients:
             keep = np.ones(self.n) if speed_rows is None else np.asarray(speed_rows, float)[:self.n]
@@ -312,7 +312,7 @@ def _stage_expressions(model, kind, perspective, tau_regularization, step=None, 
                 rows.append(res_on["margins"][i])
             elif name in ("engine_speed_min_radps", "engine_speed_max_radps") and lifted_transients:
                 # only where a gear mix could leave the engine's speed range (a parameter of
-                # the step, :func:`speed_rows_needed`); elsewhere the row is the constant 1
+                # the step, `nlp_transitions.speed_rows_needed`); elsewhere the row is the constant 1
                 # (scaled): inactive, instead of 0 >= 0 or a redundant row at en = 0
                 keep = vk[3 + ng]
                 rows.append(keep * en * res_on["margins"][i] + (1 - keep) * MARGIN_SCALES[name])
