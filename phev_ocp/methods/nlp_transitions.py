@@ -186,8 +186,8 @@ def live_modes(valid: np.ndarray, k, pm, cm) -> tuple[np.ndarray, np.ndarray]:
     A mode of step s with no pair into it (from a usable mode of step s - 1) or, before the last
     step, none out of it has weight 0 in every feasible point, so its marginal row would pin the
     gear weight at its bound 0 with no pair weight in it: a degenerate vertex on which IPOPT
-    stalls (docs/nlp.md, "Second pass" and "Third pass").  Such modes leave the mask (and their pairs the lift),
-    until every remaining mode has a pair in and out.
+    stalls (docs/nlp.md, "Second pass" and "Third pass").  Such modes leave the mask, and their
+    pairs the lift, until every remaining mode has a pair in and out.
 
     Returns
     -------
