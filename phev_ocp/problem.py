@@ -27,7 +27,7 @@ import numpy as np
 import yaml
 
 from .errors import InputError, project_root
-from .yamlio import read_yaml_mapping
+from .yamlio import load_yaml_text, read_yaml_mapping
 
 PROBLEM_KEYS = {
     "cycle": "a built-in cycle name or a CSV path",
@@ -57,7 +57,7 @@ def problems_dir() -> Path:
 def parse_value(text: str) -> Any:
     """``--set`` values are YAML scalars: ``0.3``, ``dp_fast``, ``[1, 2]``."""
     try:
-        return yaml.safe_load(text)
+        return load_yaml_text(text)
     except yaml.YAMLError:
         return text
 

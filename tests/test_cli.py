@@ -72,6 +72,16 @@ def test_bad_input_is_one_line_and_exit_2(argv, capsys):
     assert err.startswith("phev-ocp: error:") and "\n" not in err
 
 
+def test_an_ipopt_option_ipopt_rejects_is_one_line_exit_2_and_no_output(tmp_path, capsys):
+    out = tmp_path / "never"
+    argv = ["--quiet", "solve", "problems/hdudds_bwd.yaml", "--out", str(out), "--set", "solver=ipopt_relaxed",
+            "--set", "solver.ipopt.tol=small"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("phev-ocp: error:") and "\n" not in err and "ipopt.tol = 'small'" in err
+    assert not out.exists()
+
+
 def test_console_script_exit_code():
     r = subprocess.run([sys.executable, "-m", "phev_ocp.cli", "inspect", "nope"], capture_output=True, text=True)
     assert r.returncode == 2 and "Traceback" not in r.stderr

@@ -114,6 +114,18 @@ def test_garbage_yaml_never_tracebacks(tmp_path_factory, text):
         assert "\n" not in str(exc)
 
 
+@settings(max_examples=200, deadline=None)
+@given(x=st.floats(allow_nan=False, allow_infinity=False))
+def test_yaml_reads_every_float_python_writes(x):
+    """``repr`` writes ``1e-06``, which YAML 1.1 (PyYAML's default) reads as a string."""
+    from phev_ocp.problem import parse_value
+    from phev_ocp.yamlio import load_yaml_text
+
+    assert load_yaml_text(f"tol: {x!r}") == {"tol": x}
+    assert parse_value(repr(x)) == x
+    assert load_yaml_text("a: 1e3x\nb: '1e-6'\nc: 12") == {"a": "1e3x", "b": "1e-6", "c": 12}
+
+
 _leaf = st.one_of(st.none(), st.booleans(), st.integers(-10, 10), st.floats(allow_nan=True),
                   st.text(max_size=8), st.lists(st.floats(-5, 20), max_size=3))
 
