@@ -32,14 +32,17 @@ def test_bad_options_raise_input_error_naming_them():
         SOLVERS.get("nlp-relaxed").from_options({"relaxed_transients": "smooth"}, "x.yaml")
 
 
-@pytest.mark.parametrize("name, value, said", [("max_iter", "fifty", "type mismatch"),
-                                                ("no_such_option", 1, "No such IPOPT option"),
-                                                ("mu_strategy", "sometimes", "Invalid options")])
-def test_an_ipopt_option_ipopt_rejects_is_an_input_error_at_load_time(name, value, said):
+@pytest.mark.parametrize("preset, plugin, name, value, said", [
+    ("ipopt_relaxed", "ipopt", "max_iter", "fifty", "IPOPT: type mismatch"),
+    ("ipopt_relaxed", "ipopt", "no_such_option", 1, "IPOPT: No such IPOPT option"),
+    ("ipopt_relaxed", "ipopt", "mu_strategy", "sometimes", "IPOPT: Invalid options"),
+    ("bonmin", "bonmin", "no_such_option", 1, "Bonmin: No such BONMIN option"),
+    ("bonmin", "bonmin", "algorithm", "B-XX", "Bonmin: Invalid options")])
+def test_an_option_the_solver_rejects_is_an_input_error_at_load_time(preset, plugin, name, value, said):
     from phev_ocp.problem import make_solver, parse_sets
 
-    with pytest.raises(InputError, match=f"ipopt.{name} = .*IPOPT: {said}"):
-        make_solver(_problem("ipopt_relaxed", **{f"solver.ipopt.{name}": value}))
+    with pytest.raises(InputError, match=f"{plugin}.{name} = .*{said}"):
+        make_solver(_problem(preset, **{f"solver.{plugin}.{name}": value}))
     # valid ones of every type pass, and `1e-6` (a string to YAML 1.1) is read as a number
     sets = parse_sets(["solver.ipopt.max_iter=5", "solver.ipopt.mu_strategy=adaptive", "solver.ipopt.tol=1e-6"])
     solver = make_solver(_problem("ipopt_relaxed", **sets))

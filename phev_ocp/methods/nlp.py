@@ -106,36 +106,41 @@ def _validate(method: str, options: Mapping[str, Any], source: str) -> dict:
             raise InputError(source, k, val, what)
         if k == "warm_start" and val not in ("ecms", "dp"):
             raise InputError(source, k, val, what)
-        if k == "ipopt":
-            _check_ipopt_options(val, source)
+        if k in ("ipopt", "bonmin"):
+            _check_plugin_options(k, val, source)
         out[k] = val
     return out
 
 
-def _check_ipopt_options(options: Mapping[str, Any], source: str) -> None:
-    """Reject, at load time and in one line, an IPOPT option that IPOPT itself would reject (an
-    unknown name, a wrong type, an invalid setting): each is set on a one-variable NLP, as the
-    real solve would set it.  Bonmin checks its options only when it runs, so they are not probed."""
+def _check_plugin_options(plugin: str, options: Mapping[str, Any], source: str) -> None:
+    """Reject, at load time and in one line, an IPOPT or Bonmin option that the solver itself would
+    reject (an unknown name, a wrong type, an invalid setting).  Each option is set on a
+    one-variable problem, which is solved (Bonmin checks its options only when it runs)."""
     import os
 
     import casadi as ca
     from wurlitzer import pipes
 
     x = ca.SX.sym("x")
+    name_of = {"ipopt": "IPOPT", "bonmin": "Bonmin"}[plugin]
+    extra = {"ipopt": {"sb": "yes"}, "bonmin": {}}[plugin]
     for name, val in options.items():
         if name == "output_file":  # the probe would create the file
             if not isinstance(val, str):
-                raise InputError(source, f"ipopt.{name}", val, "a file name")
+                raise InputError(source, f"{plugin}.{name}", val, "a file name")
             continue
         try:
-            # IPOPT explains a rejected setting on stdout; the error below says it in one line
+            # the solvers explain a rejected setting on stdout; the error below says it in one line
             with open(os.devnull, "w") as sink, pipes(stdout=sink, stderr=sink):
-                ca.nlpsol("ipopt_option_check", "ipopt", {"x": x, "f": x * x},
-                          {"ipopt": {name: val, "sb": "yes"}, "print_time": False})
+                probe = ca.nlpsol(f"{plugin}_option_check", plugin, {"x": x, "f": (x - 0.3) ** 2},
+                                  {plugin: {name: val, **extra}, "print_time": False,
+                                   **({"discrete": [True]} if plugin == "bonmin" else {})})
+                probe(x0=0.0, lbx=0.0, ubx=1.0)
         except RuntimeError as exc:
-            said = str(exc).strip().splitlines()[-1].split(": ", 1)[-1] if str(exc).strip() else "rejected"
-            raise InputError(source, f"ipopt.{name}", val,
-                             f"an IPOPT option with a valid name, type and setting (IPOPT: {said})") from None
+            text = str(exc).strip()
+            said = text.splitlines()[-1].split(": ", 1)[-1] if text else "rejected"
+            raise InputError(source, f"{plugin}.{name}", val,
+                             f"a {name_of} option with a valid name, type and setting ({name_of}: {said})") from None
 
 
 def soc_window(model, n: int) -> tuple[np.ndarray, np.ndarray]:
