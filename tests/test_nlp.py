@@ -38,11 +38,13 @@ def test_bad_options_raise_input_error_naming_them():
     ("ipopt_relaxed", "ipopt", "mu_strategy", "sometimes", "IPOPT: Invalid options"),
     ("bonmin", "bonmin", "no_such_option", 1, "Bonmin: No such BONMIN option"),
     ("bonmin", "bonmin", "algorithm", "B-XX", "Bonmin: Invalid options")])
-def test_an_option_the_solver_rejects_is_an_input_error_at_load_time(preset, plugin, name, value, said):
+def test_an_option_the_solver_rejects_is_an_input_error_at_load_time(preset, plugin, name, value, said, capfd):
     from phev_ocp.problem import make_solver, parse_sets
 
     with pytest.raises(InputError, match=f"{plugin}.{name} = .*{said}"):
         make_solver(_problem(preset, **{f"solver.{plugin}.{name}": value}))
+    make_solver(_problem(preset, **{f"solver.{plugin}.print_level" if plugin == "ipopt" else "solver.bonmin.bb_log_level": 5}))
+    assert capfd.readouterr().out == ""  # the checks print nothing, even at a verbose print level
     # valid ones of every type pass, and `1e-6` (a string to YAML 1.1) is read as a number
     sets = parse_sets(["solver.ipopt.max_iter=5", "solver.ipopt.mu_strategy=adaptive", "solver.ipopt.tol=1e-6"])
     solver = make_solver(_problem("ipopt_relaxed", **sets))

@@ -115,7 +115,9 @@ def _validate(method: str, options: Mapping[str, Any], source: str) -> dict:
 def _check_plugin_options(plugin: str, options: Mapping[str, Any], source: str) -> None:
     """Reject, at load time and in one line, an IPOPT or Bonmin option that the solver itself would
     reject (an unknown name, a wrong type, an invalid setting).  Each option is set on a
-    one-variable problem, which is solved (Bonmin checks its options only when it runs)."""
+    one-variable problem, for Bonmin also solved (it checks its options only when it runs)."""
+    import contextlib
+    import io
     import os
 
     import casadi as ca
@@ -123,19 +125,22 @@ def _check_plugin_options(plugin: str, options: Mapping[str, Any], source: str) 
 
     x = ca.SX.sym("x")
     name_of = {"ipopt": "IPOPT", "bonmin": "Bonmin"}[plugin]
-    extra = {"ipopt": {"sb": "yes"}, "bonmin": {}}[plugin]
+    extra = {"ipopt": {"sb": "yes", "print_level": 0}, "bonmin": {}}[plugin]
     for name, val in options.items():
         if name == "output_file":  # the probe would create the file
             if not isinstance(val, str):
                 raise InputError(source, f"{plugin}.{name}", val, "a file name")
             continue
         try:
-            # the solvers explain a rejected setting on stdout; the error below says it in one line
-            with open(os.devnull, "w") as sink, pipes(stdout=sink, stderr=sink):
+            # The solvers explain a rejected setting, and log the probe, on stdout: CasADi through
+            # Python's sys.stdout, Bonmin's own code at the C level.  The error below says it in one line.
+            with open(os.devnull, "w") as sink, pipes(stdout=sink, stderr=sink), \
+                    contextlib.redirect_stdout(io.StringIO()):
                 probe = ca.nlpsol(f"{plugin}_option_check", plugin, {"x": x, "f": (x - 0.3) ** 2},
-                                  {plugin: {name: val, **extra}, "print_time": False,
+                                  {plugin: {**extra, name: val}, "print_time": False,
                                    **({"discrete": [True]} if plugin == "bonmin" else {})})
-                probe(x0=0.0, lbx=0.0, ubx=1.0)
+                if plugin == "bonmin":
+                    probe(x0=0.0, lbx=0.0, ubx=1.0)
         except RuntimeError as exc:
             text = str(exc).strip()
             said = text.splitlines()[-1].split(": ", 1)[-1] if text else "rejected"
