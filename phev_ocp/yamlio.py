@@ -1,9 +1,8 @@
 """Reading YAML input files with one-line errors."""
 from __future__ import annotations
 
-from pathlib import Path
-
 import re
+from pathlib import Path
 
 import yaml
 

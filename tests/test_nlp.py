@@ -35,7 +35,8 @@ def test_bad_options_raise_input_error_naming_them():
 @pytest.mark.parametrize("preset, plugin, name, value, said", [
     ("ipopt_relaxed", "ipopt", "max_iter", "fifty", "IPOPT: type mismatch"),
     ("ipopt_relaxed", "ipopt", "no_such_option", 1, "IPOPT: No such IPOPT option"),
-    ("ipopt_relaxed", "ipopt", "mu_strategy", "sometimes", "IPOPT: Invalid options"),
+    ("ipopt_relaxed", "ipopt", "mu_strategy", "sometimes", "IPOPT: Invalid options.*Allowed: one of monotone, adaptive"),
+    ("ipopt_relaxed", "ipopt", "tol", -1.0, "IPOPT: Invalid options.*Allowed: 0 < x <= \\+inf"),
     ("bonmin", "bonmin", "no_such_option", 1, "Bonmin: No such BONMIN option"),
     ("bonmin", "bonmin", "algorithm", "B-XX", "Bonmin: Invalid options")])
 def test_an_option_the_solver_rejects_is_an_input_error_at_load_time(preset, plugin, name, value, said, capfd):

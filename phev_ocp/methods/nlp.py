@@ -34,6 +34,7 @@ re-solve and the re-simulation always use the full model;
 """
 from __future__ import annotations
 
+import re
 import time
 from typing import Any, Mapping
 
@@ -134,8 +135,9 @@ def _check_plugin_options(plugin: str, options: Mapping[str, Any], source: str) 
         try:
             # The solvers explain a rejected setting, and log the probe, on stdout: CasADi through
             # Python's sys.stdout, Bonmin's own code at the C level.  The error below says it in one line.
+            said_on_stdout = io.StringIO()
             with open(os.devnull, "w") as sink, pipes(stdout=sink, stderr=sink), \
-                    contextlib.redirect_stdout(io.StringIO()):
+                    contextlib.redirect_stdout(said_on_stdout):
                 probe = ca.nlpsol(f"{plugin}_option_check", plugin, {"x": x, "f": (x - 0.3) ** 2},
                                   {plugin: {**extra, name: val}, "print_time": False,
                                    **({"discrete": [True]} if plugin == "bonmin" else {})})
@@ -144,8 +146,21 @@ def _check_plugin_options(plugin: str, options: Mapping[str, Any], source: str) 
         except RuntimeError as exc:
             text = str(exc).strip()
             said = text.splitlines()[-1].split(": ", 1)[-1] if text else "rejected"
+            valid = _valid_settings(said_on_stdout.getvalue())
             raise InputError(source, f"{plugin}.{name}", val,
-                             f"a {name_of} option with a valid name, type and setting ({name_of}: {said})") from None
+                             f"a valid {name_of} option: a known name, the right type and setting ({name_of}: {said}"
+                             + (f" Allowed: {valid})" if valid else ")")) from None
+
+
+def _valid_settings(explanation: str) -> str:
+    """What IPOPT's explanation of a rejected setting allows: ``one of a, b`` for a string option,
+    the range (``0 < x <= +inf``) for a number, or ``""``."""
+    lines = explanation.splitlines()
+    if "Valid Settings:" in lines:
+        names = [ln.split()[0] for ln in lines[lines.index("Valid Settings:") + 1:] if ln.startswith("\t")]
+        return "one of " + ", ".join(names) if names else ""
+    ranges = [re.sub(r"\(.*?\)", "x", ln) for ln in lines if re.fullmatch(r"\S+ <=? \(.*\) <=? \S+", ln)]
+    return ranges[0] if ranges else ""
 
 
 def soc_window(model, n: int) -> tuple[np.ndarray, np.ndarray]:
