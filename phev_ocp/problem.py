@@ -82,9 +82,11 @@ class SolverPreset:
     source: str
 
     def with_options(self, overrides: Mapping[str, Any]) -> "SolverPreset":
+        """The preset with ``overrides`` (``--set solver.KEY=V``); its errors name both origins."""
         opts = dict(self.options)
         opts.update(overrides)
-        return replace(self, options=opts)
+        keys = ", ".join(f"solver.{k}" for k in overrides)
+        return replace(self, options=opts, source=f"{self.source} with --set {keys}" if keys else self.source)
 
 
 def load_solver_preset(name_or_path: str, base_dir: Path | None = None,

@@ -79,6 +79,7 @@ def test_an_ipopt_option_ipopt_rejects_is_one_line_exit_2_and_no_output(tmp_path
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("phev-ocp: error:") and "\n" not in err and "ipopt.tol = 'small'" in err
+    assert "ipopt_relaxed.yaml with --set solver.ipopt.tol:" in err  # where the value came from
     assert not out.exists()
 
 
