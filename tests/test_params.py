@@ -123,6 +123,11 @@ def test_yaml_reads_every_float_python_writes(x):
 
     assert load_yaml_text(f"tol: {x!r}") == {"tol": x}
     assert parse_value(repr(x)) == x
+
+
+def test_yaml_keeps_quoted_and_non_numeric_exponent_text_as_strings():
+    from phev_ocp.yamlio import load_yaml_text
+
     assert load_yaml_text("a: 1e3x\nb: '1e-6'\nc: 12") == {"a": "1e3x", "b": "1e-6", "c": 12}
 
 
