@@ -368,3 +368,41 @@ def test_energy_balance_and_no_free_lunch_everywhere(en_prev, gp, en, g, tau, ta
     if r["margins"][MARGIN_NAMES.index("battery_power_discriminant_v2")] >= 0:
         assert lhs == pytest.approx(rhs, rel=1e-9, abs=1e-6)
     assert r["p_dyn_loss_w"] >= 0 and r["delta_tau_e_nm"] >= 0 and r["brake_power_w"] >= 0
+
+
+def test_rounded_table_corners_are_the_tables_away_from_corners_and_smooth_at_them():
+    """``Components(kink_width=k)`` (the relaxed NLP's representation, docs/nlp.md "Kinks"):
+    a 1-D curve is the linear interpolation of its table beyond a few widths from each corner,
+    a corner moves by at most |slope change| * width * ln 2, and the slope is continuous there;
+    a clamp is the identity inside its range."""
+    import casadi as ca
+
+    from phev_ocp.models.components import Components, clamp
+
+    k = 0.02
+    exact, smooth = Components(P), Components(P, kink_width=k)
+    curve = P.battery.cell_ocv_v
+    x, y = np.asarray(curve.x, float), np.asarray(curve.y, float)
+    width = k * np.min(np.diff(x))
+    s = ca.SX.sym("s")
+    ocv_exact = ca.Function("e", [s], [exact.battery(s, 0.0)[2]])
+    ocv_smooth = ca.Function("m", [s], [smooth.battery(s, 0.0)[2]])
+    dsmooth = ca.Function("d", [s], [ca.gradient(smooth.battery(s, 0.0)[2], s)])
+    n_cells = P.battery.cells_in_series_count
+    mid = 0.5 * (x[1:] + x[:-1])
+    far = mid[np.diff(x) > 60 * width]
+    assert far.size > 5
+    assert np.allclose(np.asarray(ocv_smooth(far)).ravel(), np.asarray(ocv_exact(far)).ravel(), rtol=0, atol=1e-9)
+    slopes = np.diff(y) / np.diff(x)
+    for i in range(1, x.size - 1):
+        shift = abs(float(ocv_smooth(x[i])) - float(ocv_exact(x[i]))) / n_cells
+        assert shift == pytest.approx(abs(slopes[i] - slopes[i - 1]) * width * math.log(2), rel=1e-6)
+        left, right = float(dsmooth(x[i] - 1e-9)), float(dsmooth(x[i] + 1e-9))
+        assert left == pytest.approx(right, rel=1e-5)
+    # the clamp: the identity inside its range, its bounds beyond, rounded only at the edges
+    c = ca.Function("c", [s], [clamp(s, 600.0, 2200.0, 2.0)])
+    inside = np.linspace(700.0, 2100.0, 8)
+    assert np.allclose(np.asarray(c(inside)).ravel(), inside, atol=1e-9)
+    edge = np.asarray(c(np.array([0.0, 600.0, 2200.0, 5000.0]))).ravel()
+    assert edge[0] == pytest.approx(600.0, abs=1e-9) and edge[3] == pytest.approx(2200.0, abs=1e-9)
+    assert edge[1] == pytest.approx(600.0 + 2.0 * math.log(2), rel=1e-12)

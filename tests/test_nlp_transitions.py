@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from phev_ocp.methods.nlp_modes import mode_table
-from phev_ocp.methods.nlp_ocp import FUEL_SCALE, NLP_MARGINS, build_ocp
-from phev_ocp.methods.nlp_transitions import (lift_x0_mode, live_modes, speed_rows_needed, transition_lift,
+from phev_ocp.methods.nlp_ocp import ENGINE_SPEED_ROW_SLACK_RADPS, FUEL_SCALE, MARGIN_SCALES, NLP_MARGINS, build_ocp
+from phev_ocp.methods.nlp_transitions import (engine_must_run, lift_x0_mode, live_modes, speed_rows_needed, transition_lift,
                                               transition_pairs, with_lifted_transitions)
 from phev_ocp.problem import load_problem, solve
 from phev_ocp.results import controls_matrix, rollout
@@ -53,13 +53,13 @@ def test_every_allowed_sequence_has_its_pairs_and_pairs_join_masked_modes(data):
     assert all((s, before[s], seq[s]) in pairs for s in range(n))
 
 
-def _lifted(pr):
+def _lifted(pr, kink_width=0.0, entropy_weight_g=0.0):
     m, inp = pr.model, pr.inputs
     n = inp.n_steps
     table = mode_table(m, inp, pr.soc_initial, n)
-    b = build_ocp(m, n, "relaxed", lifted_transients=True)
+    b = build_ocp(m, n, "relaxed", lifted_transients=True, kink_width=kink_width)
     lift = transition_lift(m, inp, table.valid, pr.x0(), b.layout, m.default_p())
-    return m, inp, n, table, b, lift, with_lifted_transitions(b, lift)
+    return m, inp, n, table, b, lift, with_lifted_transitions(b, lift, entropy_weight_g)
 
 
 def test_lifted_nlp_equals_the_full_model_at_one_hot_points():
@@ -103,27 +103,65 @@ def test_lifted_nlp_equals_the_full_model_at_one_hot_points():
     wp = plain.layout.pack_w(np.append(sim["x"][0, 1:], sim["x_final"][0]), tau, np.zeros(n), en, U[2:])
     gp = np.asarray(ca.Function("g", [plain.nlp["x"], plain.nlp["p"]], [plain.nlp["g"]])(
         wp, plain.layout.pack_p(inp.v, x0, m.default_p()))).ravel()
-    assert np.abs(g[:b.n_g] - gp).max() < 1e-9
+    speed = [1 + NLP_MARGINS.index(nm) for nm in ("engine_speed_min_radps", "engine_speed_max_radps")]
+    # the lifted engine-speed rows carry the slack (1 - en): exact at en = 1, strictly positive
+    # (inactive) at en = 0, where the model's row is 0
+    expected = gp.reshape(n, -1).copy()
+    assert (en == 0).any() and (en == 1).any()
+    expected[np.ix_(en == 0, speed)] += ENGINE_SPEED_ROW_SLACK_RADPS / MARGIN_SCALES["engine_speed_min_radps"]
+    assert np.abs(g[:b.n_g] - expected.ravel()).max() < 1e-9
     assert lift.live[en, gear - 1, np.arange(n)].all()
     # where the engine-speed rows are switched off they are the inactive constant 1 (scaled)
     need = speed_rows_needed(lift.live)
     assert 0 < need.sum() < n
     p_off = lay.pack_p(inp.v, x0, m.default_p(), engine_max_torque_nm=table.engine_max_torque_nm, speed_rows=need)
     g_off = np.asarray(fg(np.concatenate([w, z]), p_off)[1]).ravel()[:b.n_g].reshape(n, -1)
-    speed = [1 + NLP_MARGINS.index(nm) for nm in ("engine_speed_min_radps", "engine_speed_max_radps")]
     assert np.array_equal(g_off[~need][:, speed], np.ones(((~need).sum(), 2)))
-    assert np.abs(g_off[need] - gp.reshape(n, -1)[need]).max() < 1e-9
+    assert np.abs(g_off[need] - expected[need]).max() < 1e-9
     other = np.setdiff1d(np.arange(g_off.shape[1]), speed)
     assert np.abs(g_off[:, other] - gp.reshape(n, -1)[:, other]).max() < 1e-9
+    # the pair entropy term is 0 at every one-hot point: the objective is still the model's fuel
+    ent = with_lifted_transitions(b, lift, entropy_weight_g=0.1)
+    f_ent = ca.Function("f", [ent.nlp["x"], ent.nlp["p"]], [ent.nlp["f"]])(np.concatenate([w, z]), p)
+    assert float(f_ent) * FUEL_SCALE == pytest.approx(sim["fuel_kg"].sum(), rel=1e-12)
     # the same point with the transients dropped is a different (cheaper) problem: the
     # comparison above does see them
     sim0 = rollout(m, inp, x0, U, p=np.where(np.arange(m.default_p().size) > 0, 0.0, m.default_p()))
     assert sim0["fuel_kg"].sum() != pytest.approx(sim["fuel_kg"].sum(), rel=1e-6)
 
 
-def test_lifted_derivatives_equal_casadi_ad():
-    pr = _problem("ipopt_relaxed", 30)
+def test_lifted_rows_are_linearly_independent():
+    """The lifted rows and the gear-sum rows have full row rank over the variables the bounds leave
+    free (IPOPT removes fixed ones).  Manhattan's first 80 steps have a step where the engine
+    must run: with an engine-status row there (and the next step's engine out-row) the rows
+    had rank 1522 of 1524 and IPOPT's multipliers drifted to 1e9 (docs/nlp.md, "Fifth pass")."""
+    import scipy.sparse as sps
+
+    pr = _problem("ipopt_relaxed", 80, name="manhattan_ext_bwd")
     m, inp, n, table, b, lift, bb = _lifted(pr)
+    cols = b.layout.columns()
+    live = lift.live
+    must = engine_must_run(live)
+    assert must.any() and not engine_must_run(np.zeros_like(live)).any()
+    fixed = np.zeros(lift.rows.shape[1], dtype=bool)
+    fixed[cols["engine_on"][~live[1].any(axis=0) | must]] = True
+    fixed[cols["gear_w"][~live.any(axis=0)]] = True
+    lo, hi = lift.transient_bounds(n)
+    fixed[cols["r_c"][lo["r_c"] == hi["r_c"]]] = True
+    fixed[cols["tau_transient"][lo["tau_transient_nm"] == hi["tau_transient_nm"]]] = True
+    gear_sum = sps.csr_matrix((np.ones(n * m.n_gears), (np.repeat(np.arange(n), m.n_gears), cols["gear_w"].T.ravel())),
+                              shape=(n, lift.rows.shape[1]))
+    rows = sps.vstack([lift.rows, gear_sum]).tocsc()[:, ~fixed].toarray()
+    rows = rows[np.abs(rows).sum(axis=1) > 0]
+    assert np.linalg.matrix_rank(rows) == rows.shape[0]
+
+
+@pytest.mark.parametrize("kink_width, entropy_weight_g", [(0.0, 0.0), (0.02, 1e-3)])
+def test_lifted_derivatives_equal_casadi_ad(kink_width, entropy_weight_g):
+    """The compiled stage derivatives (with rounded corners and the pair entropy too) are those
+    of CasADi's AD on the NLP's own expression graph."""
+    pr = _problem("ipopt_relaxed", 30)
+    m, inp, n, table, b, lift, bb = _lifted(pr, kink_width, entropy_weight_g)
     rng = np.random.default_rng(5)
     nx = bb.nlp["x"].size1()
     w = rng.uniform(0.05, 0.9, nx)

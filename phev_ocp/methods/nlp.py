@@ -27,9 +27,14 @@ engine-on evaluation for fuel and engine limits (default true, see docs/nlp.md);
 ``relaxed_transients`` (EXT-BWD): how the relaxation treats the transient terms, ``dropped``
 (default: the model parameters ``rc_scale = dyn_loss_scale = engine_inertia_scale = 0``, a weaker
 bound, docs/nlp.md "What the dropped relaxation bounds"), ``lifted`` (lifted mode transitions,
-exact at integer points, :mod:`.nlp_transitions`; about 5 times slower per solve) or ``model`` (the model's products of
+exact at integer points, :mod:`.nlp_transitions`; 2-4 times slower per full cycle) or ``model`` (the model's products of
 fractional indicators; IPOPT does not converge on full cycles); the integer recovery, the rounded
 re-solve and the re-simulation always use the full model;
+``lift_entropy_g`` (``lifted`` only, grams, default 1e-3): weight of the pair weights' entropy
+term, 0 at every one-hot point (:func:`.nlp_transitions.pair_entropy_function`);
+``lift_kink_width`` (``lifted`` only, default 0.02): the lifted relaxation evaluates the model with
+the corners of its tables rounded over this fraction of each table step (``Components.kink_width``;
+0 for the model's own corners); every other NLP uses the model's own;
 ``max_rounding_attempts`` (``nlp-rounded``, 1..4).
 """
 from __future__ import annotations
@@ -49,7 +54,8 @@ from .nlp_modes import ecms_warm_start, mode_table
 from .nlp_ocp import FUEL_SCALE, SOC_EQ_SCALE, build_ocp
 from .nlp_sequence import soc_targeting_lambda
 from .nlp_rounding import round_modes
-from .nlp_transitions import lift_x0_mode, speed_rows_needed, transition_lift, with_lifted_transitions
+from .nlp_transitions import (engine_must_run, lift_x0_mode, pair_entropy_floor_g, pair_entropy_function,
+                              speed_rows_needed, transition_lift, with_lifted_transitions)
 
 RELAXED_TRANSIENTS = ("lifted", "dropped", "model")
 DEFAULT_IPOPT = {"print_level": 0, "sb": "yes", "max_iter": 3000, "tol": 1e-6, "mu_strategy": "monotone"}
@@ -63,6 +69,8 @@ _COMMON = {
     "perspective": (bool, "true or false"),
     "tau_regularization": (float, "a number >= 0"),
     "relaxed_transients": (str, "lifted, dropped or model"),
+    "lift_entropy_g": (float, "a number >= 0 (grams)"),
+    "lift_kink_width": (float, "a number >= 0 (0: the model's own table corners)"),
 }
 _EXTRA = {
     "nlp-relaxed": {},
@@ -74,7 +82,7 @@ _EXTRA = {
               "max_steps": (int, "a whole number >= 1")},
 }
 _DEFAULTS = {"ipopt": {}, "warm_start": "ecms", "dp_preset": "dp_fast", "perspective": True,
-             "tau_regularization": 0.0, "relaxed_transients": "dropped", "min_dwell_steps": 3, "engine_min_dwell_steps": 3, "gear_rounding": "costate",
+             "tau_regularization": 0.0, "relaxed_transients": "dropped", "lift_entropy_g": 1e-3, "lift_kink_width": 0.02, "min_dwell_steps": 3, "engine_min_dwell_steps": 3, "gear_rounding": "costate",
              "max_rounding_attempts": 4, "bonmin": {}, "max_steps": 60}
 
 
@@ -276,8 +284,13 @@ class _NLPBase:
         treatment = (self.options["relaxed_transients"] if kind == "relaxed" else "model") if m.extended else None
         lifted = treatment == "lifted"
         drop_transients = treatment == "dropped"
+        # the lifted relaxation stalls on the corners of the model's tables (docs/nlp.md, "Fifth
+        # pass"): it evaluates the model with rounded corners; the other relaxations converge on
+        # the model's own and take more iterations with rounded ones
+        kink_width = self.options["lift_kink_width"] if lifted else 0.0
         built = build_ocp(m, n, kind, perspective=self.options["perspective"],
-                          tau_regularization=self.options["tau_regularization"], lifted_transients=lifted)
+                          tau_regularization=self.options["tau_regularization"], lifted_transients=lifted,
+                          kink_width=kink_width)
         pm = np.asarray(m.default_p(), dtype=float).ravel().copy()
         sim = rollout(m, inp, x0, U0)
         bub, b0 = self._brake_guess(inp, sim, n)
@@ -288,11 +301,13 @@ class _NLPBase:
         if lifted:
             t_lift = time.perf_counter()
             lift = transition_lift(m, inp, table.valid, x0, lay, pm, table.engine_max_torque_nm)
-            built = with_lifted_transitions(built, lift)
+            built = with_lifted_transitions(built, lift, self.options["lift_entropy_g"])
             z0 = lift.weights_of_sequence(U0[1], np.argmax(U0[2:], axis=0) + 1, lift_x0_mode(m, x0))
             transient0 = {"r_c": sim["r_c"].ravel(), "tau_transient_nm": sim["tau_transient_nm"].ravel()}
             transient_lo, transient_hi = lift.transient_bounds(n)
             info.update(lifted_pairs=lift.n_pairs, lifted_rows=int(lift.rows.shape[0]),
+                        lift_entropy_g=self.options["lift_entropy_g"],
+                        lift_entropy_floor_g=pair_entropy_floor_g(lift, self.options["lift_entropy_g"]),
                         lift_s=time.perf_counter() - t_lift)
         w0 = lay.pack_w(soc_traj, U0[0], b0, U0[1], U0[2:], **transient0)
         lbx = lay.pack_w(lo, np.zeros(n), np.zeros(n), np.zeros(n), np.zeros((m.n_gears, n)), **transient_lo)
@@ -303,6 +318,9 @@ class _NLPBase:
                          **transient_hi)
         lbx[n - 1] = ubx[n - 1] = problem.soc_final
         if lifted:
+            # where every usable mode has the engine on, en = 1 is a bound, not a row
+            # (:func:`.nlp_transitions.transition_lift`)
+            lbx[lay.columns()["engine_on"][engine_must_run(lift.live)]] = 1.0
             w0, lbx, ubx = (np.concatenate([w0, z0]), np.concatenate([lbx, np.zeros(lift.n_pairs)]),
                             np.concatenate([ubx, np.full(lift.n_pairs, np.inf)]))
         opts = plugin_opts if plugin_opts is not None else self._ipopt_opts()
@@ -329,7 +347,11 @@ class _NLPBase:
                 # wall time in each NLP function; the rest of solve_s is IPOPT itself (mostly MUMPS)
                 "function_wall_s": {k[len("t_wall_"):]: float(v) for k, v in stats.items()
                                     if k.startswith("t_wall_") and k != "t_wall_total"},
-                "transients_dropped": drop_transients, "relaxed_transients": treatment, **info}
+                "transients_dropped": drop_transients, "relaxed_transients": treatment, "kink_width": kink_width,
+                **info}
+        if lifted and self.options["lift_entropy_g"] > 0.0:
+            z = np.asarray(sol["x"]).ravel()[lay.nw:]
+            meta["lift_entropy_term_g"] = float(pair_entropy_function(z.size, self.options["lift_entropy_g"])(z)[0])
         d = lay.split_w(np.asarray(sol["x"]))
         d["costate_kg_per_soc"] = costate_kg_per_soc(np.asarray(sol["lam_g"]), built)
         return m, inp, n, x0, table, d, meta

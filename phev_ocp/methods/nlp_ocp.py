@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from ..models.components import Components
 from ..models.powertrain import step_outputs
 from ..models.signature import MARGIN_NAMES
 from ..progress import progress
@@ -57,6 +58,8 @@ MARGIN_SCALES = {
     "engine_speed_min_radps": 1e2, "engine_speed_max_radps": 1e2,
     "mg_torque_max_nm": 1e3, "mg_torque_min_nm": 1e3, "mg_speed_max_radps": 1e2,
 }
+#: The lifted relaxation's engine-speed rows are en * margin_on + slack * (1 - en) >= 0 (docs/nlp.md).
+ENGINE_SPEED_ROW_SLACK_RADPS = 1.0
 KINDS = ("relaxed", "fixed", "minlp")
 # Margins that are simple bounds of NLP variables at every feasible point (SoC(k+1) is the
 # variable soc[k] once the dynamics hold; tau_eR >= 0 is its lower bound): they go to lbx/ubx,
@@ -255,7 +258,7 @@ _CACHE: dict = {}
 
 
 def _stage_function(model, kind: str, perspective: bool, tau_regularization: float,
-                    lifted_transients: bool = False) -> ca.Function:
+                    lifted_transients: bool = False, kink_width: float = 0.0) -> ca.Function:
     """SX Function ``(zp, z, v, pm) -> (f, g)`` of one step of the NLP (module doc).
 
     ``zp = (soc, engine_on, gear_1..n)`` of the previous step (for step 0: the initial state),
@@ -264,22 +267,26 @@ def _stage_function(model, kind: str, perspective: bool, tau_regularization: flo
     inputs, ``pm`` the model parameters.
     """
     zp, z, vk, pm, f, g = _stage_expressions(model, kind, perspective, tau_regularization,
-                                             lifted_transients=lifted_transients)
+                                             lifted_transients=lifted_transients, kink_width=kink_width)
     return ca.Function("nlp_stage", [zp, z, vk, pm], [f, g], ["zp", "z", "v", "pm"], ["f", "g"])
 
 
-def _stage_expressions(model, kind, perspective, tau_regularization, step=None, lifted_transients=False):
+def _stage_expressions(model, kind, perspective, tau_regularization, step=None, lifted_transients=False,
+                       kink_width=0.0):
     """Symbols ``zp, z, v, pm`` and the stage's ``f, g`` at them (:func:`_stage_function`).
     ``step(x, u, v, p, transients)`` returns the model's named outputs; by default it is
     ``model.step`` (:func:`.nlp_stage.map_lifted_stage` passes the same equations with lifted
     maps).  With ``lifted_transients`` the stage's own variables ``r_c`` and ``tau_transient``
     replace the model's transient terms (``powertrain.step_outputs``, argument ``transients``);
-    :mod:`.nlp_transitions` ties them to lifted mode transitions."""
+    :mod:`.nlp_transitions` ties them to lifted mode transitions.  With ``kink_width`` > 0 the
+    model's equations are evaluated with rounded table corners (``Components.kink_width``)."""
     if step is None:
+        comp = Components(model.params, kink_width) if kink_width else model.components
+
         def step(x, u, v, p, transients=None):
-            if transients is None:
+            if transients is None and not kink_width:
                 return model.step(x=x, u=u, v=v, p=p)
-            return step_outputs(model.components, model.extended, x, u, v, p, transients)
+            return step_outputs(comp, model.extended, x, u, v, p, transients)
     ng = model.n_gears
     integers_var = kind != "fixed"
     zp = ca.SX.sym("zp", 2 + ng)
@@ -315,7 +322,10 @@ def _stage_expressions(model, kind, perspective, tau_regularization, step=None, 
                 # the step, `nlp_transitions.speed_rows_needed`); elsewhere the row is the constant 1
                 # (scaled): inactive, instead of 0 >= 0 or a redundant row at en = 0
                 keep = vk[3 + ng]
-                rows.append(keep * en * res_on["margins"][i] + (1 - keep) * MARGIN_SCALES[name])
+                # + slack (1 - en): the row is strictly inactive at en = 0 (exact at en = 1), so
+                # it is never active together with the bound en >= 0 (docs/nlp.md)
+                row = en * res_on["margins"][i] + ENGINE_SPEED_ROW_SLACK_RADPS * (1 - en)
+                rows.append(keep * row + (1 - keep) * MARGIN_SCALES[name])
             elif name in ("engine_speed_min_radps", "engine_speed_max_radps"):
                 rows.append(en * res_on["margins"][i])
             else:
@@ -365,7 +375,7 @@ def _stage_args(model, lay: "OCPLayout", w, pvec):
 
 def build_ocp(model, n: int, kind: str = "relaxed", perspective: bool = True,
               tau_regularization: float = 0.0, compiled_derivatives: bool = True,
-              lifted_transients: bool = False) -> BuiltOCP:
+              lifted_transients: bool = False, kink_width: float = 0.0) -> BuiltOCP:
     """Build (or fetch from the cache) the full-cycle NLP for ``model`` over ``n`` steps.
 
     Parameters
@@ -388,6 +398,9 @@ def build_ocp(model, n: int, kind: str = "relaxed", perspective: bool = True,
         ``relaxed`` kind only: every step gets the variables ``r_c`` and ``tau_transient`` in
         place of the model's transient terms; :mod:`.nlp_transitions` adds the lifted mode
         transitions that define them.
+    kink_width : float
+        Round the corners of the model's tables (``Components.kink_width``; 0: the model's own
+        piecewise-linear curves and clamps).
 
     Returns
     -------
@@ -398,7 +411,7 @@ def build_ocp(model, n: int, kind: str = "relaxed", perspective: bool = True,
     if lifted_transients and kind != "relaxed":
         raise ValueError("lifted transients are a relaxation: kind must be 'relaxed'")
     key = (id(model), model.name, n, kind, perspective, tau_regularization, compiled_derivatives,
-           lifted_transients)
+           lifted_transients, kink_width)
     hit = _CACHE.get(key)
     if hit is not None and hit[0] is model:
         return hit[1]
@@ -408,7 +421,7 @@ def build_ocp(model, n: int, kind: str = "relaxed", perspective: bool = True,
     lay = OCPLayout(n=n, n_gears=ng, kind=kind, nx=model.nx, np_model=npm, lifted_transients=lifted_transients)
     nw = lay.nw
     npar = lay.nv * n + model.nx + npm + (0 if lay.integers_are_variables else n * (1 + ng))
-    stage = _stage_function(model, kind, perspective, tau_regularization, lifted_transients)
+    stage = _stage_function(model, kind, perspective, tau_regularization, lifted_transients, kink_width)
     w = ca.SX.sym("w", nw)
     pvec = ca.SX.sym("p", npar)
     Fs, Gs = stage.map(n)(*_stage_args(model, lay, w, pvec))
@@ -424,7 +437,7 @@ def build_ocp(model, n: int, kind: str = "relaxed", perspective: bool = True,
     derivs = None
     if compiled_derivatives:
         lifted = map_lifted_stage(model, lambda step: _stage_expressions(
-            model, kind, perspective, tau_regularization, step, lifted_transients))
+            model, kind, perspective, tau_regularization, step, lifted_transients), kink_width)
         derivs = build_stage_derivatives(stage, n, ng, nw, npar, m_per, lay.integers_are_variables,
                                          lambda x, p: _stage_args(model, lay, x, p), lifted=lifted,
                                          n_transient=lay.n_transient)

@@ -103,8 +103,8 @@ class _TaylorMapComponents(Components):
     """Components whose 2-D maps (every name of ``MAP_NAMES``) are Taylor polynomials in fresh
     coefficient symbols."""
 
-    def __init__(self, params):
-        super().__init__(params)
+    def __init__(self, params, kink_width: float = 0.0):
+        super().__init__(params, kink_width)
         self.coefficients: list = []  # (symbols, definition) per map evaluation
         self._coeff_fun = {}
         for name in self.MAP_NAMES:
@@ -129,10 +129,11 @@ class _TaylorMapComponents(Components):
         return q[2] + q[3] * d0 + q[4] * d1 + 0.5 * (q[5] * d0 ** 2 + 2 * q[6] * d0 * d1 + q[7] * d1 ** 2)
 
 
-def map_lifted_stage(model, stage_expressions) -> LiftedStage:
+def map_lifted_stage(model, stage_expressions, kink_width: float = 0.0) -> LiftedStage:
     """The stage of ``stage_expressions(step) -> (zp, z, v, pm, f, g)`` with its 2-D maps lifted
-    (module doc).  ``step(x, u, v, p)`` is handed the model's equations with Taylor maps."""
-    comp = _TaylorMapComponents(model.params)
+    (module doc).  ``step(x, u, v, p)`` is handed the model's equations with Taylor maps (and the
+    rounded corners of ``Components.kink_width``)."""
+    comp = _TaylorMapComponents(model.params, kink_width)
 
     def step(x, u, v, p, transients=None):
         return step_outputs(comp, model.extended, x, u, v, p, transients)

@@ -212,6 +212,12 @@ def live_modes(valid: np.ndarray, k, pm, cm) -> tuple[np.ndarray, np.ndarray]:
         flat = live
 
 
+def engine_must_run(live: np.ndarray) -> np.ndarray:
+    """Steps at which every usable mode has the engine on: there ``en = 1`` is a bound of the lifted
+    NLP, and no row (:func:`transition_lift`)."""
+    return live[1].any(axis=0) & ~live[0].any(axis=0)
+
+
 def speed_rows_needed(live: np.ndarray) -> np.ndarray:
     """Steps at which the relaxation's engine-speed rows ``en * (omega_e - limit) >= 0`` can bind.
 
@@ -250,8 +256,15 @@ def transition_lift(model, inputs, valid: np.ndarray, x0: np.ndarray, lay, p_mod
     iz = nw + np.arange(P)
     cols = lay.columns()
     en_col, g_col, rc_col, tt_col = cols["engine_on"], cols["gear_w"], cols["r_c"], cols["tau_transient"]
-    engine_ok = live[1].any(axis=0)
     gear_ok = live.any(axis=0)
+    # The engine rows are needed only where some gear may run with the engine on or off.  Where
+    # every usable gear has one engine status, the engine status is a sum of gear weights: the
+    # engine's in-row at s and out-row at s + 1 would be sums of gear rows, a linearly dependent
+    # pair (IPOPT's multipliers then drift to 1e9, docs/nlp.md).  One row en = sum of the
+    # engine-on gears' weights replaces them; at a step where the engine must be on, en is fixed
+    # by its bounds (:func:`engine_must_run`).
+    engine_free = (live[0] & live[1]).any(axis=0)
+    engine_by_gear = live[1].any(axis=0) & ~engine_free & live[0].any(axis=0)
     r_i, c_i, vals = [], [], []
     row = 0
 
@@ -266,12 +279,18 @@ def transition_lift(model, inputs, valid: np.ndarray, x0: np.ndarray, lay, p_mod
     bounds = np.searchsorted(k[order], np.arange(n + 1))
     for s in range(n):
         sel = order[bounds[s]:bounds[s + 1]]
-        if engine_ok[s]:
+        if engine_free[s]:
             add_row(sel[cm[sel] >= ng], en_col[s])
+        elif engine_by_gear[s]:
+            on_gears = np.flatnonzero(live[1, :, s])
+            r_i.extend([row] * (on_gears.size + 1))
+            c_i.extend(g_col[on_gears, s].tolist() + [en_col[s]])
+            vals.extend([1.0] * on_gears.size + [-1.0])
+            row += 1
         for j in np.flatnonzero(gear_ok[:, s]):
             add_row(sel[cm[sel] % ng == j], g_col[j, s])
         if s >= 1:
-            if engine_ok[s - 1]:
+            if engine_free[s - 1]:
                 add_row(sel[pm[sel] >= ng], en_col[s - 1])
             # the last previous-gear row follows from the others and the two sums of weights
             for j in np.flatnonzero(gear_ok[:, s - 1])[:-1]:
@@ -293,10 +312,44 @@ def _dm(a: sps.spmatrix) -> ca.DM:
     return ca.DM(sp, a.data.tolist())
 
 
-def with_lifted_transitions(built: BuiltOCP, lift: TransitionLift) -> BuiltOCP:
+#: Shift inside the pair entropy's logarithm: keeps it finite at IPOPT's relaxed bound z >= -1e-8.
+ENTROPY_SHIFT = 1e-6
+
+
+def pair_entropy_function(n_pairs: int, weight_g: float) -> ca.Function:
+    """``z -> (value, gradient, Hessian)`` of the pair weights' entropy term (docs/nlp.md).
+
+    The term is ``weight_g * sum(phi(z))`` with ``phi(z) = (z + d) ln(z + d) - d ln d - z ((1 + d)
+    ln(1 + d) - d ln d)``, ``d = ENTROPY_SHIFT``: convex, and ``phi(0) = phi(1) = 0``, so it is 0 at
+    every one-hot point (the NLP is the model there) and <= 0 between them (the relaxation stays a
+    lower bound).  Its curvature ``weight_g / (z + d)`` removes the flat directions of the pair
+    weights (transports with the same marginals and the same transient numbers).
+    """
+    z = ca.SX.sym("z", n_pairs)
+    d = ENTROPY_SHIFT
+    slope = (1 + d) * np.log1p(d) - d * np.log(d)
+    value = weight_g * ca.sum1((z + d) * ca.log(z + d) - d * np.log(d) - slope * z)
+    grad = ca.gradient(value, z)
+    return ca.Function("pair_entropy", [z], [value, grad, ca.jacobian(grad, z)],
+                       ["z"], ["value", "grad", "hess"])
+
+
+def pair_entropy_floor_g(lift: "TransitionLift", weight_g: float) -> float:
+    """The lowest value the entropy term can take: each step's pair weights sum to 1, and a sum of
+    the convex ``phi`` over them is lowest where they are equal."""
+    if weight_g == 0.0 or lift.n_pairs == 0:
+        return 0.0
+    counts = np.bincount(lift.step)
+    counts = counts[counts > 0]
+    phi = pair_entropy_function(1, 1.0)
+    return float(weight_g * sum(c * float(phi(1.0 / c)[0]) for c in counts))
+
+
+def with_lifted_transitions(built: BuiltOCP, lift: TransitionLift, entropy_weight_g: float = 0.0) -> BuiltOCP:
     """``built`` (a relaxed NLP with ``lifted_transients``) plus the pair weights as variables
     appended to ``w`` and ``lift.rows`` appended to ``g`` (= 0).  The stage derivatives are reused;
-    the new rows are constant and enter the Jacobian as they are."""
+    the new rows are constant and enter the Jacobian as they are.  With ``entropy_weight_g`` > 0 the
+    objective gets the pair entropy term of :func:`pair_entropy_function`."""
     lay = built.layout
     if not lay.lifted_transients:
         raise ValueError("the NLP was not built with lifted_transients")
@@ -304,8 +357,11 @@ def with_lifted_transitions(built: BuiltOCP, lift: TransitionLift) -> BuiltOCP:
     m_main = built.lbg.size
     A = _dm(lift.rows)
     # the NLP's own f and g stay one SX graph, as for the other kinds
-    xs = ca.vertcat(built.nlp["x"], ca.SX.sym("z", nz))
-    nlp = {"x": xs, "p": built.nlp["p"], "f": built.nlp["f"],
+    zs = ca.SX.sym("z", nz)
+    xs = ca.vertcat(built.nlp["x"], zs)
+    entropy = pair_entropy_function(nz, entropy_weight_g) if entropy_weight_g > 0.0 else None
+    f = built.nlp["f"] + (entropy(zs)[0] if entropy is not None else 0)
+    nlp = {"x": xs, "p": built.nlp["p"], "f": f,
            "g": ca.vertcat(built.nlp["g"], ca.mtimes(ca.SX(A), xs))}
     x = ca.MX.sym("x", nw + nz)
     p = ca.MX.sym("p", built.nlp["p"].size1())
@@ -315,14 +371,19 @@ def with_lifted_transitions(built: BuiltOCP, lift: TransitionLift) -> BuiltOCP:
         # IPOPT reads the gradient as a dense vector: a structurally sparse output would leave
         # the pair entries of its buffer unwritten
         fg, gr = derivs.grad_f(x[:nw], p)
-        grad_f = ca.Function("nlp_grad_f", [x, p], [fg, ca.densify(ca.vertcat(gr, ca.MX(nz, 1)))], ["x", "p"], ["f", "grad_f_x"])
+        if entropy is not None:
+            ent_f, ent_grad, ent_hess = entropy(x[nw:])
+            fg = fg + ent_f
+        else:
+            ent_grad, ent_hess = ca.MX(nz, 1), ca.MX(nz, nz)
+        grad_f = ca.Function("nlp_grad_f", [x, p], [fg, ca.densify(ca.vertcat(gr, ent_grad))], ["x", "p"], ["f", "grad_f_x"])
         gm, jm = derivs.jac_g(x[:nw], p)
         jac = ca.vertcat(ca.horzcat(jm, ca.MX(m_main, nz)), ca.MX(A))
         jac_g = ca.Function("nlp_jac_g", [x, p], [ca.vertcat(gm, ca.mtimes(A, x)), jac], ["x", "p"], ["g", "jac_g_x"])
         lam_f = ca.MX.sym("lam_f")
         lam_g = ca.MX.sym("lam_g", lbg.size)
         hm = derivs.hess_lag(x[:nw], p, lam_f, lam_g[:m_main])
-        hess = ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [ca.diagcat(hm, ca.MX(nz, nz))],
+        hess = ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [ca.diagcat(hm, lam_f * ent_hess)],
                            ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
         derivs = replace(derivs, grad_f=grad_f, jac_g=jac_g, hess_lag=hess)
     ubg = np.concatenate([built.ubg, np.zeros(A.size1())])

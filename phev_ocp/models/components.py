@@ -25,13 +25,31 @@ RPM = np.pi / 30.0  # rad/s per rpm
 DISCRIMINANT_FLOOR_V2 = 1e-6  # battery: floor under the square root of eq. 6 (see ``battery``)
 
 
-def _interp1(name: str, curve: Curve, xscale: float = 1.0, yscale: float = 1.0) -> ca.Function:
+def softplus(u, width: float):
+    """``width * ln(1 + exp(u / width))``: a smooth ``max(u, 0)``.  The two branches are the same
+    function (so every derivative is right at u = 0 too); each exponent is <= 0, so it never
+    overflows."""
+    return ca.if_else(u > 0, u + width * ca.log1p(ca.exp(-u / width)), width * ca.log1p(ca.exp(u / width)))
+
+
+def _interp1(name: str, curve: Curve, xscale: float = 1.0, yscale: float = 1.0,
+             kink_width: float = 0.0) -> ca.Function:
     # CasADi's piecewise-linear SX expression rather than a linear ``interpolant``: the same
     # interpolation (to round-off), but inlined into the step's graph, so derivatives need no
     # call into an interpolant per direction (the NLP's Hessian made ~120 such calls per step).
     x = ca.SX.sym("x")
-    return ca.Function(name, [x], [ca.pw_lin(x, ca.DM(np.asarray(curve.x, float) * xscale),
-                                             ca.DM(np.asarray(curve.y, float) * yscale))])
+    xs = np.asarray(curve.x, float) * xscale
+    ys = np.asarray(curve.y, float) * yscale
+    if kink_width == 0.0 or xs.size <= 2:
+        return ca.Function(name, [x], [ca.pw_lin(x, ca.DM(xs), ca.DM(ys))])
+    # the same line segments as a sum of hinges, each corner rounded by a softplus of width
+    # kink_width * (shortest segment); extrapolated like pw_lin, with the end slopes
+    slopes = np.diff(ys) / np.diff(xs)
+    width = kink_width * float(np.min(np.diff(xs)))
+    expr = ys[0] + slopes[0] * (x - xs[0])
+    for i in range(1, xs.size - 1):
+        expr = expr + (slopes[i] - slopes[i - 1]) * softplus(x - xs[i], width)
+    return ca.Function(name, [x], [expr])
 
 
 def _interp2(name: str, grid: Grid2D, xscale: float, yscale: float, zscale: float) -> ca.Function:
@@ -40,16 +58,25 @@ def _interp2(name: str, grid: Grid2D, xscale: float, yscale: float, zscale: floa
                           (np.asarray(grid.z) * zscale).ravel(order="F"))
 
 
-def clamp(x, lo: float, hi: float):
-    """Clamp an interpolant argument to its table range (the tables are not extrapolated)."""
-    return ca.fmin(ca.fmax(x, lo), hi)
+def clamp(x, lo: float, hi: float, width: float = 0.0):
+    """Clamp an interpolant argument to its table range (the tables are not extrapolated).
+    With ``width`` > 0 (in the units of ``x``) both corners are rounded by a softplus."""
+    if width == 0.0:
+        return ca.fmin(ca.fmax(x, lo), hi)
+    return lo + softplus(x - lo, width) - softplus(x - hi, width)
 
 
-def _clamped_curve(name: str, curve: Curve, in_name: str, out_name: str) -> ca.Function:
+def _step(nodes, kink_width: float, scale: float = 1.0) -> float:
+    """Rounding width of a table axis: kink_width times its shortest step."""
+    return kink_width * float(np.min(np.diff(np.asarray(nodes, float)))) * scale
+
+
+def _clamped_curve(name: str, curve: Curve, in_name: str, out_name: str, kink_width: float = 0.0) -> ca.Function:
     """A linear 1-D map of speed [rad/s] (table in rpm), held constant outside the table."""
-    raw = _interp1(name + "_raw", curve, RPM)
+    raw = _interp1(name + "_raw", curve, RPM, kink_width=kink_width)
     w = ca.SX.sym(in_name)
-    return ca.Function(name, [w], [raw(clamp(w, curve.x[0] * RPM, curve.x[-1] * RPM))], [in_name], [out_name])
+    return ca.Function(name, [w], [raw(clamp(w, curve.x[0] * RPM, curve.x[-1] * RPM, _step(curve.x, kink_width, RPM)))],
+                       [in_name], [out_name])
 
 
 @dataclass(frozen=True)
@@ -66,11 +93,13 @@ class ClampedMap:
     raw: ca.Function
     in_names: tuple
     out_name: str
+    kink_width: float = 0.0
 
     def arguments(self, w, t):
         """The interpolant's argument: ``(w, t)`` clamped to the table (a 2-vector)."""
-        g = self.grid
-        return ca.vertcat(clamp(w, g.x[0] * RPM, g.x[-1] * RPM), clamp(t, g.y[0], g.y[-1]))
+        g, k = self.grid, self.kink_width
+        return ca.vertcat(clamp(w, g.x[0] * RPM, g.x[-1] * RPM, _step(g.x, k, RPM)),
+                          clamp(t, g.y[0], g.y[-1], _step(g.y, k)))
 
     @cached_property
     def function(self) -> ca.Function:
@@ -78,15 +107,25 @@ class ClampedMap:
         return ca.Function(self.name, [w, t], [self.raw(self.arguments(w, t))], list(self.in_names), [self.out_name])
 
 
-def _clamped_map(name: str, grid: Grid2D, zscale: float, in_names: list[str], out_name: str) -> ClampedMap:
-    return ClampedMap(name, grid, _interp2(name + "_raw", grid, RPM, 1.0, zscale), tuple(in_names), out_name)
+def _clamped_map(name: str, grid: Grid2D, zscale: float, in_names: list[str], out_name: str,
+                 kink_width: float = 0.0) -> ClampedMap:
+    return ClampedMap(name, grid, _interp2(name + "_raw", grid, RPM, 1.0, zscale), tuple(in_names), out_name,
+                      kink_width)
 
 
 @dataclass
 class Components:
-    """SI-unit CasADi maps and constants derived once from a :class:`VehicleParamSet`."""
+    """SI-unit CasADi maps and constants derived once from a :class:`VehicleParamSet`.
+
+    ``kink_width`` = 0 (the model) interpolates the 1-D curves linearly and clamps map arguments
+    to their tables.  A consumer that needs continuous second derivatives (the relaxed NLP,
+    docs/nlp.md "Kinks") builds its own ``Components`` with ``kink_width`` > 0: the same
+    tables, with every corner of a 1-D curve and every clamp of a map argument rounded by a
+    softplus whose width is kink_width times the shortest step of that table axis.
+    """
 
     params: VehicleParamSet
+    kink_width: float = 0.0
 
     # ---- constants ---------------------------------------------------------------------
     @cached_property
@@ -142,9 +181,9 @@ class Components:
         ``function``."""
         return {
             "fuel_map": _clamped_map("fuel_map", self.params.engine.fuel_map_g_per_h, 1e-3 / 3600.0,
-                                     ["omega_e_radps", "tau_e_nm"], "fuel_kg_per_s"),
+                                     ["omega_e_radps", "tau_e_nm"], "fuel_kg_per_s", self.kink_width),
             "mg_electric_power": _clamped_map("mg_electric_power", self.params.mg.electric_power_kw, 1e3,
-                                              ["omega_mg_radps", "tau_mg_nm"], "p_el_w"),
+                                              ["omega_mg_radps", "tau_mg_nm"], "p_el_w", self.kink_width),
         }
 
     @cached_property
@@ -155,21 +194,23 @@ class Components:
     @cached_property
     def engine_max_torque(self) -> ca.Function:
         return _clamped_curve("engine_max_torque", self.params.engine.full_load_torque_nm,
-                              "omega_e_radps", "tau_e_max_nm")
+                              "omega_e_radps", "tau_e_max_nm", self.kink_width)
 
     @cached_property
     def engine_drag_torque(self) -> ca.Function:
         # Below the first table speed (idle) the drag is held at its idle value.
         return _clamped_curve("engine_drag_torque", self.params.engine.drag_torque_nm,
-                              "omega_e_radps", "tau_drag_nm")
+                              "omega_e_radps", "tau_drag_nm", self.kink_width)
 
     @cached_property
     def mg_torque_limits(self) -> ca.Function:
         mg = self.params.mg
-        hi = _interp1("mg_tmax_raw", mg.max_motor_torque_nm, RPM)
-        lo = _interp1("mg_tmin_raw", mg.max_generator_torque_nm, RPM)
+        k = self.kink_width
+        hi = _interp1("mg_tmax_raw", mg.max_motor_torque_nm, RPM, kink_width=k)
+        lo = _interp1("mg_tmin_raw", mg.max_generator_torque_nm, RPM, kink_width=k)
         w = ca.SX.sym("omega_mg")
-        wc = clamp(w, mg.max_motor_torque_nm.x[0] * RPM, mg.max_motor_torque_nm.x[-1] * RPM)
+        wc = clamp(w, mg.max_motor_torque_nm.x[0] * RPM, mg.max_motor_torque_nm.x[-1] * RPM,
+                   _step(mg.max_motor_torque_nm.x, k, RPM))
         return ca.Function("mg_torque_limits", [w], [hi(wc), lo(wc)], ["omega_mg_radps"],
                            ["tau_mg_max_nm", "tau_mg_min_nm"])
 
@@ -187,10 +228,11 @@ class Components:
         """
         b = self.params.battery
         n = b.cells_in_series_count
-        ocv = _interp1("cell_ocv", b.cell_ocv_v)
-        res = _interp1("cell_r", b.cell_resistance_ohm)
+        k = self.kink_width
+        ocv = _interp1("cell_ocv", b.cell_ocv_v, kink_width=k)
+        res = _interp1("cell_r", b.cell_resistance_ohm, kink_width=k)
         soc, p = ca.SX.sym("soc"), ca.SX.sym("p_batt_w")
-        s = clamp(soc, b.cell_ocv_v.x[0], b.cell_ocv_v.x[-1])
+        s = clamp(soc, b.cell_ocv_v.x[0], b.cell_ocv_v.x[-1], _step(b.cell_ocv_v.x, k))
         u_oc = n * ocv(s)
         r = n * res(s) + b.interconnect_resistance_ohm
         disc = u_oc ** 2 - 4.0 * r * p
