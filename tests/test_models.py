@@ -406,3 +406,7 @@ def test_rounded_table_corners_are_the_tables_away_from_corners_and_smooth_at_th
     edge = np.asarray(c(np.array([0.0, 600.0, 2200.0, 5000.0]))).ravel()
     assert edge[0] == pytest.approx(600.0, abs=1e-9) and edge[3] == pytest.approx(2200.0, abs=1e-9)
     assert edge[1] == pytest.approx(600.0 + 2.0 * math.log(2), rel=1e-12)
+    # right at a corner the curvature is the softplus's 1 / (4 width), from either branch
+    d2 = ca.Function("d2", [s], [ca.hessian(clamp(s, 600.0, 2200.0, 2.0), s)[0]])
+    assert float(d2(600.0)) == pytest.approx(1.0 / 8.0, rel=1e-9)
+    assert float(d2(600.0 + 1e-9)) == pytest.approx(1.0 / 8.0, rel=1e-6)
