@@ -371,7 +371,7 @@ def test_energy_balance_and_no_free_lunch_everywhere(en_prev, gp, en, g, tau, ta
 
 
 def test_rounded_table_corners_are_the_tables_away_from_corners_and_smooth_at_them():
-    """``Components(kink_width=k)`` (the relaxed NLP's representation, docs/nlp.md "Kinks"):
+    """``Components(kink_width=k)`` (the lifted relaxation's representation, docs/nlp.md "Rounded table corners"):
     a 1-D curve is the linear interpolation of its table beyond a few widths from each corner,
     a corner moves by at most |slope change| * width * ln 2, and the slope is continuous there;
     a clamp is the identity inside its range."""

@@ -118,8 +118,8 @@ class Components:
     """SI-unit CasADi maps and constants derived once from a :class:`VehicleParamSet`.
 
     ``kink_width`` = 0 (the model) interpolates the 1-D curves linearly and clamps map arguments
-    to their tables.  A consumer that needs continuous second derivatives (the relaxed NLP,
-    docs/nlp.md "Kinks") builds its own ``Components`` with ``kink_width`` > 0: the same
+    to their tables.  A consumer that needs continuous second derivatives (the NLP's lifted
+    relaxation, docs/nlp.md "Rounded table corners") builds its own ``Components`` with ``kink_width`` > 0: the same
     tables, with every corner of a 1-D curve and every clamp of a map argument rounded by a
     softplus whose width is kink_width times the shortest step of that table axis.
     """
