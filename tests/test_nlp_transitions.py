@@ -202,6 +202,8 @@ def test_lifted_relaxation_converges_below_dp_and_above_the_dropped_one():
     assert lifted.metadata["relaxed_transients"] == "lifted"
     assert lifted.metadata["transients_dropped"] is False
     assert lifted.metadata["lifted_pairs"] > n
+    # the pair entropy lowers the value between integer points, never below its floor
+    assert lifted.metadata["lift_entropy_floor_g"] <= lifted.metadata["lift_entropy_term_g"] <= 0.0
     dropped = solve(_problem("ipopt_relaxed", n, soc_final=socf, **{"solver.warm_start": "dp",
                                                                      "solver.relaxed_transients": "dropped"}))
     assert dropped.status == "ok", dropped.message

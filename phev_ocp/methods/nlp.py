@@ -54,7 +54,7 @@ from .nlp_modes import ecms_warm_start, mode_table
 from .nlp_ocp import FUEL_SCALE, SOC_EQ_SCALE, build_ocp
 from .nlp_sequence import soc_targeting_lambda
 from .nlp_rounding import round_modes
-from .nlp_transitions import (engine_must_run, lift_x0_mode, pair_entropy_floor_g, pair_entropy_function,
+from .nlp_transitions import (engine_must_run, lift_x0_mode, pair_entropy_floor_g, pair_entropy_g,
                               speed_rows_needed, transition_lift, with_lifted_transitions)
 
 RELAXED_TRANSIENTS = ("lifted", "dropped", "model")
@@ -350,8 +350,8 @@ class _NLPBase:
                 "transients_dropped": drop_transients, "relaxed_transients": treatment, "kink_width": kink_width,
                 **info}
         if lifted and self.options["lift_entropy_g"] > 0.0:
-            z = np.asarray(sol["x"]).ravel()[lay.nw:]
-            meta["lift_entropy_term_g"] = float(pair_entropy_function(z.size, self.options["lift_entropy_g"])(z)[0])
+            meta["lift_entropy_term_g"] = pair_entropy_g(np.asarray(sol["x"]).ravel()[lay.nw:],
+                                                         self.options["lift_entropy_g"])
         d = lay.split_w(np.asarray(sol["x"]))
         d["costate_kg_per_soc"] = costate_kg_per_soc(np.asarray(sol["lam_g"]), built)
         return m, inp, n, x0, table, d, meta

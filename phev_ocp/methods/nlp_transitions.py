@@ -29,6 +29,7 @@ leave the mask (:func:`live_modes`).
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 
 import casadi as ca
@@ -316,6 +317,17 @@ def _dm(a: sps.spmatrix) -> ca.DM:
 ENTROPY_SHIFT = 1e-6
 
 
+@functools.lru_cache(maxsize=None)
+def _phi() -> ca.Function:
+    """``z -> (phi(z), phi'(z), phi''(z))`` for one pair weight (:func:`pair_entropy_function`)."""
+    z = ca.SX.sym("z")
+    d = ENTROPY_SHIFT
+    slope = (1 + d) * np.log1p(d) - d * np.log(d)
+    phi = (z + d) * ca.log(z + d) - d * np.log(d) - slope * z
+    dphi = ca.gradient(phi, z)
+    return ca.Function("pair_phi", [z], [phi, dphi, ca.gradient(dphi, z)])
+
+
 def pair_entropy_function(n_pairs: int, weight_g: float) -> ca.Function:
     """``z -> (value, gradient, Hessian)`` of the pair weights' entropy term (docs/nlp.md).
 
@@ -326,12 +338,16 @@ def pair_entropy_function(n_pairs: int, weight_g: float) -> ca.Function:
     weights (transports with the same marginals and the same transient numbers).
     """
     z = ca.SX.sym("z", n_pairs)
-    d = ENTROPY_SHIFT
-    slope = (1 + d) * np.log1p(d) - d * np.log(d)
-    value = weight_g * ca.sum1((z + d) * ca.log(z + d) - d * np.log(d) - slope * z)
-    grad = ca.gradient(value, z)
-    return ca.Function("pair_entropy", [z], [value, grad, ca.jacobian(grad, z)],
+    phi, dphi, d2phi = _phi().map(n_pairs)(z.T)
+    return ca.Function("pair_entropy", [z], [weight_g * ca.sum2(phi), weight_g * dphi.T, ca.diag(weight_g * d2phi.T)],
                        ["z"], ["value", "grad", "hess"])
+
+
+def pair_entropy_g(z: np.ndarray, weight_g: float) -> float:
+    """The entropy term's value at the pair weights ``z`` (numeric, without building the NLP's
+    Function)."""
+    z = np.asarray(z, dtype=float).ravel()
+    return float(weight_g * np.sum(np.asarray(_phi().map(z.size)(z[None, :])[0])))
 
 
 def pair_entropy_floor_g(lift: "TransitionLift", weight_g: float) -> float:
@@ -341,8 +357,7 @@ def pair_entropy_floor_g(lift: "TransitionLift", weight_g: float) -> float:
         return 0.0
     counts = np.bincount(lift.step)
     counts = counts[counts > 0]
-    phi = pair_entropy_function(1, 1.0)
-    return float(weight_g * sum(c * float(phi(1.0 / c)[0]) for c in counts))
+    return float(weight_g * sum(c * float(_phi()(1.0 / c)[0]) for c in counts))
 
 
 def with_lifted_transitions(built: BuiltOCP, lift: TransitionLift, entropy_weight_g: float = 0.0) -> BuiltOCP:
