@@ -269,12 +269,16 @@ def transition_lift(model, inputs, valid: np.ndarray, x0: np.ndarray, lay, p_mod
     r_i, c_i, vals = [], [], []
     row = 0
 
-    def add_row(zsel, var_col, coef=None):
+    def add_sum_row(cols_in, coefs, var_col):
+        """The row ``sum coefs * w[cols_in] - w[var_col] = 0``."""
         nonlocal row
-        r_i.extend([row] * (zsel.size + 1))
-        c_i.extend(iz[zsel].tolist() + [var_col])
-        vals.extend((np.ones(zsel.size) if coef is None else coef[zsel]).tolist() + [-1.0])
+        r_i.extend([row] * (len(cols_in) + 1))
+        c_i.extend(list(cols_in) + [var_col])
+        vals.extend(list(coefs) + [-1.0])
         row += 1
+
+    def add_row(zsel, var_col, coef=None):
+        add_sum_row(iz[zsel].tolist(), (np.ones(zsel.size) if coef is None else coef[zsel]).tolist(), var_col)
 
     order = np.argsort(k, kind="stable")
     bounds = np.searchsorted(k[order], np.arange(n + 1))
@@ -284,10 +288,7 @@ def transition_lift(model, inputs, valid: np.ndarray, x0: np.ndarray, lay, p_mod
             add_row(sel[cm[sel] >= ng], en_col[s])
         elif engine_by_gear[s]:
             on_gears = np.flatnonzero(live[1, :, s])
-            r_i.extend([row] * (on_gears.size + 1))
-            c_i.extend(g_col[on_gears, s].tolist() + [en_col[s]])
-            vals.extend([1.0] * on_gears.size + [-1.0])
-            row += 1
+            add_sum_row(g_col[on_gears, s].tolist(), [1.0] * on_gears.size, en_col[s])
         for j in np.flatnonzero(gear_ok[:, s]):
             add_row(sel[cm[sel] % ng == j], g_col[j, s])
         if s >= 1:
