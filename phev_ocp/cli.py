@@ -124,7 +124,7 @@ def _eval_point(model, text: str) -> None:
     pt = _parse_point(text, EVAL_KEYS, "--eval")
     c = model.components
     rw = model.params.vehicle.wheel_radius_m
-    dt = model.params.sample_time_s
+    dt = model.dt_s
     v_kmh = pt.get("speed_kmh", 30.0)
     v_prev = pt.get("speed_prev_kmh", v_kmh - pt.get("accel_mps2", 0.0) * 3.6 * dt)
     accel = pt.get("accel_mps2", (v_kmh - v_prev) / 3.6 / dt)

@@ -254,6 +254,7 @@ class TransientParams:
     rc_engine_on_shift_no_m_fraction: float = _p("-", "fraction")
     rc_shift_m_fraction: float = _p("-", "fraction")
     rc_shift_no_m_fraction: float = _p("-", "fraction")
+    rc_reference_step_s: float = _p("s")
     include_m_add_flag: float = _p("-", "flag")
 
 
@@ -288,7 +289,6 @@ class VehicleParamSet:
     """
 
     name: str
-    sample_time_s: float
     gravity_m_per_s2: float
     vehicle: VehicleParams
     gearbox: GearboxParams
@@ -308,8 +308,7 @@ class VehicleParamSet:
 
     def flat(self) -> dict[str, Any]:
         """All scalar parameters as ``{"group.key": value}`` (tables excluded)."""
-        out: dict[str, Any] = {"sample_time_s": self.sample_time_s,
-                               "gravity_m_per_s2": self.gravity_m_per_s2}
+        out: dict[str, Any] = {"gravity_m_per_s2": self.gravity_m_per_s2}
         for gname, gcls in _GROUPS.items():
             g = getattr(self, gname)
             for f in fields(gcls):
@@ -331,7 +330,7 @@ _GROUPS = {
     "engine": EngineParams, "mg": MGParams, "battery": BatteryParams,
     "inertias": InertiaParams, "transient": TransientParams, "control": ControlParams,
 }
-_TOP = {"name", "sample_time_s", "gravity_m_per_s2"}
+_TOP = {"name", "gravity_m_per_s2"}
 
 
 def _unit_hint(key: str, group_cls) -> str:
@@ -407,12 +406,15 @@ def _build(raw: Mapping[str, Any], src: Path, base_dir: Path) -> VehicleParamSet
     if not isinstance(raw, Mapping):
         raise InputError(src, "<top level>", type(raw).__name__, "a mapping of parameter groups")
     for key in raw:
+        if key == "sample_time_s":
+            raise InputError(src, key, raw[key] if not isinstance(raw[key], Mapping) else "{...}",
+                             "not a vehicle parameter: the step length T_d is the problem's time_step_s")
         if key not in _GROUPS and key not in _TOP:
             raise InputError(src, key, raw[key] if not isinstance(raw[key], Mapping) else "{...}",
                              "unknown key; allowed: " + ", ".join(sorted(_TOP | set(_GROUPS))))
     prov: dict[str, Provenance] = {}
     top: dict[str, Any] = {}
-    for key in ("sample_time_s", "gravity_m_per_s2"):
+    for key in ("gravity_m_per_s2",):
         if key not in raw:
             raise InputError(src, key, "missing", "a required key")
         val, pr = _unwrap(src, key, raw[key])
@@ -503,15 +505,14 @@ def _build(raw: Mapping[str, Any], src: Path, base_dir: Path) -> VehicleParamSet
 
     name, _ = _unwrap(src, "name", raw.get("name", src.stem))
     return VehicleParamSet(
-        name=str(name), sample_time_s=top["sample_time_s"], gravity_m_per_s2=top["gravity_m_per_s2"],
+        name=str(name), gravity_m_per_s2=top["gravity_m_per_s2"],
         provenance=prov, source=str(src),
         **{g: _GROUPS[g](**groups[g]) for g in _GROUPS},
     )
 
 
 def _to_raw(ps: VehicleParamSet) -> dict[str, Any]:
-    raw: dict[str, Any] = {"name": ps.name, "sample_time_s": ps.sample_time_s,
-                           "gravity_m_per_s2": ps.gravity_m_per_s2}
+    raw: dict[str, Any] = {"name": ps.name, "gravity_m_per_s2": ps.gravity_m_per_s2}
     for gname, gcls in _GROUPS.items():
         g = getattr(ps, gname)
         raw[gname] = {}
@@ -585,7 +586,7 @@ def describe(ps: VehicleParamSet) -> list[tuple[str, Any, str, str, str]]:
             g, n = key.split(".")
             unit = next(f.metadata["unit"] for f in fields(_GROUPS[g]) if f.name == n)
         else:
-            unit = {"sample_time_s": "s", "gravity_m_per_s2": "m/s2"}[key]
+            unit = {"gravity_m_per_s2": "m/s2"}[key]
         pr = ps.provenance.get(key, Provenance("?", ""))
         rows.append((key, val, unit, pr.status, pr.ref))
     return rows

@@ -13,6 +13,7 @@ A problem says *what* to solve::
     engine_on_initial: 0
     gear_initial: 1
     horizon_steps: 60        # solve only the first N steps
+    time_step_s: 1.0         # T_d: the cycle is resampled to it and the model discretised with it
 
 A preset says *how*: ``method: dp`` plus that method's options.  ``--set key=value`` overrides a
 problem key, or a preset option as ``solver.KEY=value``.
@@ -40,6 +41,7 @@ PROBLEM_KEYS = {
     "engine_on_initial": "0 or 1",
     "gear_initial": "a gear number",
     "horizon_steps": "a positive whole number of steps",
+    "time_step_s": "the step length T_d in seconds, 0.001 .. 60 (default 1, the paper's)",
     "name": "a label",
     "description": "free text",
 }
@@ -151,6 +153,7 @@ def build_problem(data: Mapping[str, Any], source: str | Path = "<problem>",
     from .cycles import BUILTIN_CYCLES, load_cycle
     from .models import MODEL_NAMES, build_model
     from .models.inputs import external_inputs
+    from .models.powertrain import DEFAULT_TIME_STEP_S
     from .params import load_params
 
     src = str(source)
@@ -166,18 +169,22 @@ def build_problem(data: Mapping[str, Any], source: str | Path = "<problem>",
         raise InputError(src, "model", model_name, "one of " + ", ".join(MODEL_NAMES))
     soc0 = _check_fraction(src, "soc_initial", data["soc_initial"])
     socf = _check_fraction(src, "soc_final", data["soc_final"])
+    dt = data.get("time_step_s", DEFAULT_TIME_STEP_S)
+    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not 1e-3 <= float(dt) <= 60.0:
+        raise InputError(src, "time_step_s", dt, PROBLEM_KEYS["time_step_s"])
+    dt = float(dt)
     cyc = str(data["cycle"])
     cyc_path = base_dir / cyc
-    cycle = load_cycle(cyc if cyc in BUILTIN_CYCLES or not cyc_path.is_file() else cyc_path)
+    cycle = load_cycle(cyc if cyc in BUILTIN_CYCLES or not cyc_path.is_file() else cyc_path, dt_s=dt)
     overrides = data.get("param_overrides") or {}
     if not isinstance(overrides, Mapping):
         raise InputError(src, "param_overrides", overrides, "a mapping group.key: value")
     ppath = data.get("params")
     params = load_params(base_dir / ppath if ppath else None, overrides=overrides)
-    key = (model_name, str(ppath), tuple(sorted((str(k), str(v)) for k, v in overrides.items())))
+    key = (model_name, str(ppath), tuple(sorted((str(k), str(v)) for k, v in overrides.items())), dt)
     cache = models_cache if models_cache is not None else {}
     if key not in cache:
-        cache[key] = build_model(model_name, params)
+        cache[key] = build_model(model_name, params, dt)
     model = cache[key]
     en0 = data.get("engine_on_initial", 0)
     if en0 not in (0, 1):

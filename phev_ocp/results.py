@@ -154,14 +154,7 @@ def _fmt(x) -> str:
 # ------------------------------------------------------------------------------------------
 def controls_matrix(model, tau_eR_nm, engine_on, gear) -> np.ndarray:
     """Stack per-step (tau_eR, engine status, 1-based gear) into the model's ``u`` columns."""
-    tau = np.asarray(tau_eR_nm, dtype=float)
-    en = np.asarray(engine_on, dtype=float)
-    gear = np.asarray(gear, dtype=int)
-    n = tau.size
-    u = np.zeros((model.nu, n))
-    u[0], u[1] = tau, en
-    u[2 + gear - 1, np.arange(n)] = 1.0
-    return u
+    return model.encoder.u(np.atleast_1d(tau_eR_nm), np.atleast_1d(engine_on), np.atleast_1d(gear))
 
 
 def rollout(model, inputs, x0, U, p=None) -> dict[str, np.ndarray]:

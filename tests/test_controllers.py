@@ -146,7 +146,7 @@ def _eq8_independent(model, params, cols_u, x, v):
         else:
             eta_c = (u_oc[i] * current[i]) / p_b[i] if abs(p_b[i]) > 1e-9 else 1.0
             m_batt[i] = a_ek * eta_c * p_b[i]
-    cost = res["fuel_kg"].ravel() / params.sample_time_s + m_batt
+    cost = res["fuel_kg"].ravel() / model.dt_s + m_batt
     feas = np.all(res["margins"] >= -1e-6, axis=0)
     return cost, feas, res
 

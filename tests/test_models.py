@@ -83,7 +83,7 @@ def test_eq6_soc_dynamics_known_answer(bwd):
         + b.interconnect_resistance_ohm
     soc_dot = (math.sqrt(ocv ** 2 - 4 * res * p_batt) - ocv) / (2 * b.capacity_c * res)
     out = bwd.battery(soc, p_batt)
-    assert float(out[0]) == pytest.approx(soc + P.sample_time_s * soc_dot, rel=1e-12)
+    assert float(out[0]) == pytest.approx(soc + bwd.dt_s * soc_dot, rel=1e-12)
     assert float(out[1]) == pytest.approx((ocv - math.sqrt(ocv ** 2 - 4 * res * p_batt)) / (2 * res), rel=1e-12)
 
 
@@ -385,9 +385,9 @@ def test_rounded_table_corners_are_the_tables_away_from_corners_and_smooth_at_th
     x, y = np.asarray(curve.x, float), np.asarray(curve.y, float)
     width = k * np.min(np.diff(x))
     s = ca.SX.sym("s")
-    ocv_exact = ca.Function("e", [s], [exact.battery(s, 0.0)[2]])
-    ocv_smooth = ca.Function("m", [s], [smooth.battery(s, 0.0)[2]])
-    dsmooth = ca.Function("d", [s], [ca.gradient(smooth.battery(s, 0.0)[2], s)])
+    ocv_exact = ca.Function("e", [s], [exact.battery(s, 0.0)[1]])
+    ocv_smooth = ca.Function("m", [s], [smooth.battery(s, 0.0)[1]])
+    dsmooth = ca.Function("d", [s], [ca.gradient(smooth.battery(s, 0.0)[1], s)])
     n_cells = P.battery.cells_in_series_count
     mid = 0.5 * (x[1:] + x[:-1])
     far = mid[np.diff(x) > 60 * width]

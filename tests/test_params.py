@@ -32,7 +32,7 @@ def test_rc_defaults_follow_the_section_3_3_timings():
     t = p.transient
     engage = t.clutch_engagement_time_s + t.clutch_actuator_lag_s + t.engine_torque_ramp_s / 2
     dog, msync, sync, clutch_open = 0.06, 0.20, 0.10, 3 * t.clutch_actuator_lag_s
-    td = p.sample_time_s
+    td = t.rc_reference_step_s
     assert t.rc_engine_on_fraction == pytest.approx(engage / td, abs=5e-3)
     assert t.rc_engine_on_shift_m_fraction == pytest.approx((dog + msync + dog + engage) / td, abs=5e-3)
     assert t.rc_engine_on_shift_no_m_fraction == pytest.approx((sync + engage) / td, abs=5e-3)

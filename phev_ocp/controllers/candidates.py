@@ -104,7 +104,7 @@ def _build(model, m: int) -> CandidateGrid:
     def column(tau, en, g):
         u = ca.vertcat(tau, en, ca.DM(np.eye(n)[g]))
         r = model.step(x=x, u=u, v=v, p=p)
-        _, _, u_oc, _, _ = comp.battery(soc, r["p_batt_w"])
+        _, _, u_oc, _, _ = model.battery(soc, r["p_batt_w"])
         rows = [tau, en, r["fuel_kg"], r["p_batt_w"], r["battery_current_a"], r["p_batt_loss_w"],
                 u_oc, r["x_next"][0], r["p_dyn_loss_w"], r["r_c"]]
         return ca.vertcat(*rows), r["margins"], r

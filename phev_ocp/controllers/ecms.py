@@ -148,7 +148,7 @@ class EcmsController:
         self.p = model_p_vector(self.model, o["model_p"], source, f"{self.name}.model_p")
         self.grid = candidate_grid(self.model, o["torque_levels_per_side"])
         self.n = self.model.n_gears
-        self.td = self.params.sample_time_s
+        self.td = self.model.dt_s
         self._gear = self.grid.gear
 
     # ---- pieces -------------------------------------------------------------------------
@@ -300,7 +300,7 @@ class EcmsDpLambda(EcmsController):
         self.p = model_p_vector(self.model, o["model_p"], source, f"{self.name}.model_p")
         self.grid = candidate_grid(self.model, o["torque_levels_per_side"])
         self.n = self.model.n_gears
-        self.td = self.params.sample_time_s
+        self.td = self.model.dt_s
         self._gear = self.grid.gear
         lam = o["lambda_kg"]
         self.lambda_kg = None if lam is None else np.asarray(lam, dtype=float)

@@ -11,7 +11,6 @@
 # Map tables are CSV files in tables/ (copied from shared/params with SOURCES.md).
 
 name: p2_city_bus
-sample_time_s: {value: 1.0, status: paper, ref: "P sec. 2.2, T_d = 1 s"}
 gravity_m_per_s2: {value: 9.81, status: public, ref: "standard gravity (rounded)"}
 vehicle:
   mass_kg: {value: 12635, status: paper, ref: "P App. A (printed '12.635 kg', read as 12 635 kg)"}
@@ -85,6 +84,9 @@ transient:
   rc_engine_on_shift_no_m_fraction: {value: 0.47, status: estimated, ref: "0.10 synchronizer + 0.37"}
   rc_shift_m_fraction: {value: 0.84, status: estimated, ref: "0.15 clutch open + 0.32 (as above) + 0.37"}
   rc_shift_no_m_fraction: {value: 0.62, status: estimated, ref: "0.15 clutch open + 0.10 synchronizer + 0.37"}
+  # the fractions above are of this step; a model discretised with another T_d keeps the dead
+  # times (seconds) and rescales them: r_c(T_d) = min(1, r_c * rc_reference_step_s / T_d)
+  rc_reference_step_s: {value: 1.0, status: paper, ref: "P sec. 2.2, T_d = 1 s (the step the r_c fractions refer to)"}
   include_m_add_flag: {value: 1, status: paper, ref: "P eq. 30 (1 = add the rotating-mass term to tau_w for EXT-BWD)"}
 
 control:

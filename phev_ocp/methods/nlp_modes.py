@@ -94,7 +94,7 @@ def mode_table(model, inputs, soc0: float, n: int, n_tau: int = 9, tol: float = 
     feas = (marg[keep] >= -tol).all(axis=0)
     fuel = np.concatenate([out0["fuel_kg"].ravel(), out2["fuel_kg"].ravel()])
     pb = np.concatenate([out0["p_batt_w"].ravel(), out2["p_batt_w"].ravel()])
-    td = model.params.sample_time_s
+    td = model.dt_s
     # arrange candidates as (M, N): candidates of step k are the columns with K == k, in order
     order = np.lexsort((np.arange(K.size), K))
     m = K.size // n

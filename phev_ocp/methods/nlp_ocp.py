@@ -286,7 +286,7 @@ def _stage_expressions(model, kind, perspective, tau_regularization, step=None, 
         def step(x, u, v, p, transients=None):
             if transients is None and not kink_width:
                 return model.step(x=x, u=u, v=v, p=p)
-            return step_outputs(comp, model.extended, x, u, v, p, transients)
+            return step_outputs(comp, model.extended, x, u, v, p, model.dt_s, transients)
     ng = model.n_gears
     integers_var = kind != "fixed"
     zp = ca.SX.sym("zp", 2 + ng)

@@ -136,7 +136,7 @@ def map_lifted_stage(model, stage_expressions, kink_width: float = 0.0) -> Lifte
     comp = _TaylorMapComponents(model.params, kink_width)
 
     def step(x, u, v, p, transients=None):
-        return step_outputs(comp, model.extended, x, u, v, p, transients)
+        return step_outputs(comp, model.extended, x, u, v, p, model.dt_s, transients)
 
     zp, z, vk, pm, f, g = stage_expressions(step)
     q = ca.vertcat(*[c[0] for c in comp.coefficients])

@@ -222,9 +222,11 @@ class Components:
     # ---- battery (eq. 6) -----------------------------------------------------------------
     @cached_property
     def battery(self) -> ca.Function:
-        """SoC update (eq. 6, forward Euler over T_d) and battery quantities.
+        """Battery quantities of eq. 6, time-free: the current and the SoC rate.
 
-        Inputs ``(soc, p_batt_w)``; outputs ``soc_next, current_a, u_oc_v, r_ohm, discriminant_v2``.
+        Inputs ``(soc, p_batt_w)``; outputs ``current_a, u_oc_v, r_ohm, discriminant_v2,
+        soc_rate_per_s`` (dSoC/dt = -I / Q).  A discretised model integrates the rate over its
+        step (:func:`phev_ocp.models.powertrain.build_model`); a forward model inside an ODE.
         """
         b = self.params.battery
         n = b.cells_in_series_count
@@ -242,10 +244,10 @@ class Components:
         # IPOPT at a trial point); it moves the current by < 1e-3 V / 2R, only where the margin is
         # below 1e-6 V^2.
         current = (u_oc - ca.sqrt(ca.fmax(disc, DISCRIMINANT_FLOOR_V2))) / (2.0 * r)
-        soc_next = soc - self.params.sample_time_s * current / b.capacity_c
-        return ca.Function("battery", [soc, p], [soc_next, current, u_oc, r, disc],
+        rate = -current / b.capacity_c
+        return ca.Function("battery", [soc, p], [current, u_oc, r, disc, rate],
                            ["soc", "p_batt_w"],
-                           ["soc_next", "current_a", "u_oc_v", "r_ohm", "discriminant_v2"])
+                           ["current_a", "u_oc_v", "r_ohm", "discriminant_v2", "soc_rate_per_s"])
 
     # ---- transmission (eq. 3) --------------------------------------------------------------
     def input_shaft_torque(self, tau_w, omega_w):

@@ -173,20 +173,21 @@ def external_inputs(model: Model, cycle, soc_reference: float | None = None) -> 
     """
     comp = model.components
     prm = model.params
-    dt = prm.sample_time_s
+    dt = model.dt_s
     rw = prm.vehicle.wheel_radius_m
     speed = np.asarray(cycle.speed_mps, dtype=float)
     grade_s = np.asarray(cycle.grade_rad, dtype=float)
     notices = list(getattr(cycle, "notices", ()))
-    if abs(cycle.dt_s - dt) > 1e-9:
-        from ..cycles import load_cycle  # resample to the model step
-        cycle = load_cycle(cycle.source, dt_s=dt)
-        speed = np.asarray(cycle.speed_mps, dtype=float)
-        grade_s = np.asarray(cycle.grade_rad, dtype=float)
+    if speed.size > 1 and abs(cycle.dt_s - dt) > 1e-9:
+        # the cycle must be loaded at the model's step (load_cycle(..., dt_s)): resampling here
+        # from the file would undo whatever the caller did to it (a horizon cut)
+        from ..errors import InputError
+        raise InputError(cycle.source or cycle.name, "time step", cycle.dt_s,
+                         f"the model's time step {dt:g} s (load the cycle with dt_s={dt:g})")
     n = speed.size - 1
     grade = 0.5 * (grade_s[:-1] + grade_s[1:])
     use_m_add = model.extended and prm.transient.include_m_add_flag > 0
-    shift_map = build_shift_map(build_model("bwd", prm)) if use_m_add else None
+    shift_map = build_shift_map(build_model("bwd", prm, dt)) if use_m_add else None
     road = comp.road_load
     deliverable = DeliveryCheck(model, soc_reference)
 

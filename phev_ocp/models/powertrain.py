@@ -25,9 +25,14 @@ import numpy as np
 
 from ..params import VehicleParamSet, load_params
 from .components import Components
+from .encoding import Encoder, State
 from .signature import MARGIN_NAMES, OUTPUT_NAMES, Signature, make_signature
 
 MODEL_NAMES = ("bwd", "ext-bwd")
+#: the margins that depend on the battery alone, (soc, p_batt): the first rows of ``margins``
+BATTERY_MARGIN_NAMES = MARGIN_NAMES[:5]
+#: The paper's step length T_d [s] (sec. 2.2), the default of every problem's ``time_step_s``.
+DEFAULT_TIME_STEP_S = 1.0
 
 
 @dataclass
@@ -45,7 +50,12 @@ class Model:
     step : casadi.Function
         ``step(x, u, v, p) -> (x_next, margins, fuel_kg, p_batt_w, ...)``.
     components : Components
-        The maps and sub-models (``battery``, ``road_load`` ...) the expressions are made of.
+        The time-free maps and sub-models (``battery``, ``road_load`` ...) the expressions are
+        made of.
+    dt_s : float
+        The step length T_d the model is discretised with.
+    encoder : Encoder
+        Packs and decodes ``x``, ``u`` and modes.
     """
 
     name: str
@@ -54,7 +64,20 @@ class Model:
     step: ca.Function
     components: Components
     extended: bool
+    dt_s: float = DEFAULT_TIME_STEP_S
     _cache: dict = field(default_factory=dict, repr=False)
+
+    @cached_property
+    def encoder(self) -> Encoder:
+        return Encoder(self.params.n_gears, self.extended)
+
+    def memo(self, key, build):
+        """A value derived from this model and ``key``, built once by ``build()`` and kept with
+        the model (compiled libraries, mapped Functions): consumers never hold a second cache
+        of a model's derived Functions that could outlive or mismatch it."""
+        if key not in self._cache:
+            self._cache[key] = build()
+        return self._cache[key]
 
     # ---- numeric helpers ------------------------------------------------------------------
     @property
@@ -75,20 +98,14 @@ class Model:
         return np.array([vals.get(n, d) for n, _, d in self.signature.p], dtype=float)
 
     def x_vector(self, soc: float, engine_on_prev: float = 0.0, gear_prev: int = 1) -> np.ndarray:
-        """State vector from SoC (and, for EXT-BWD, the previous engine status and 1-based gear)."""
-        if not self.extended:
-            return np.array([soc], dtype=float)
-        x = np.zeros(self.nx)
-        x[0], x[1] = soc, engine_on_prev
-        x[2 + gear_prev - 1] = 1.0
-        return x
+        """State vector from SoC (and, for EXT-BWD, the previous engine status and 1-based gear);
+        :meth:`Encoder.x` of ``encoder``."""
+        return self.encoder.x(soc, engine_on_prev, gear_prev)
 
     def u_vector(self, tau_eR_nm: float, engine_on: float, gear: int) -> np.ndarray:
-        """Control vector from engine torque reference, engine status and 1-based gear."""
-        u = np.zeros(self.nu)
-        u[0], u[1] = tau_eR_nm, engine_on
-        u[2 + gear - 1] = 1.0
-        return u
+        """Control vector from engine torque reference, engine status and 1-based gear;
+        :meth:`Encoder.u` of ``encoder``."""
+        return self.encoder.u(tau_eR_nm, engine_on, gear)
 
     def output_index(self, name: str) -> int:
         return self.step.index_out(name)
@@ -114,15 +131,27 @@ class Model:
 
     def batch(self, n: int, parallelization: str = "serial") -> ca.Function:
         """``step`` mapped over ``n`` columns (cached)."""
-        key = ("map", n, parallelization)
-        if key not in self._cache:
-            self._cache[key] = self.step.map(n, parallelization)
-        return self._cache[key]
+        return self.memo(("map", n, parallelization), lambda: self.step.map(n, parallelization))
 
-    @property
+    @cached_property
     def battery(self) -> ca.Function:
-        """The battery sub-model ``(soc, p_batt_w) -> soc_next, current_a, ...`` (eq. 6)."""
-        return self.components.battery
+        """The battery over one step, ``(soc, p_batt_w) -> soc_next, current_a, u_oc_v, r_ohm,
+        discriminant_v2`` (eq. 6, forward Euler over ``dt_s``): the same expression as in ``step``."""
+        soc, p = ca.SX.sym("soc"), ca.SX.sym("p_batt_w")
+        current, u_oc, r, disc, rate = self.components.battery(soc, p)
+        return ca.Function("battery_step", [soc, p], [soc + self.dt_s * rate, current, u_oc, r, disc],
+                           ["soc", "p_batt_w"], ["soc_next", "current_a", "u_oc_v", "r_ohm", "discriminant_v2"])
+
+    @cached_property
+    def battery_margins(self) -> ca.Function:
+        """``(soc, p_batt_w) -> margins`` of the battery bounds (``BATTERY_MARGIN_NAMES``) over one
+        step: the same expressions as the first rows of ``step``'s margins."""
+        soc, p = ca.SX.sym("soc"), ca.SX.sym("p_batt_w")
+        soc_next, current, _, _, disc = self.battery(soc, p)
+        m = battery_margin_expressions(self.params, soc_next, current, disc)
+        assert tuple(m) == BATTERY_MARGIN_NAMES
+        return ca.Function("battery_margins", [soc, p], [ca.vertcat(*m.values())], ["soc", "p_batt_w"],
+                           ["margins"])
 
     @cached_property
     def expression_size(self) -> dict[str, int]:
@@ -134,7 +163,8 @@ def _bcast(a: np.ndarray, n: int) -> np.ndarray:
     return np.tile(a, (1, n)) if a.shape[1] == 1 and n > 1 else a
 
 
-def build_model(kind: str = "ext-bwd", params: VehicleParamSet | None = None) -> Model:
+def build_model(kind: str = "ext-bwd", params: VehicleParamSet | None = None,
+                dt_s: float = DEFAULT_TIME_STEP_S) -> Model:
     """Build the BWD or EXT-BWD model as CasADi Functions.
 
     Parameters
@@ -142,6 +172,9 @@ def build_model(kind: str = "ext-bwd", params: VehicleParamSet | None = None) ->
     kind : {"bwd", "ext-bwd"}
     params : VehicleParamSet, optional
         Default: the built-in bus.
+    dt_s : float
+        Step length T_d [s] the time-free components are discretised with (the problem's
+        ``time_step_s``; default the paper's 1 s).
 
     Returns
     -------
@@ -151,6 +184,9 @@ def build_model(kind: str = "ext-bwd", params: VehicleParamSet | None = None) ->
 
     if kind not in MODEL_NAMES:
         raise InputError("model", "model", kind, "one of " + ", ".join(MODEL_NAMES))
+    if isinstance(dt_s, bool) or not isinstance(dt_s, (int, float)) or not 1e-3 <= float(dt_s) <= 60.0:
+        raise InputError("model", "time_step_s", dt_s, "a step length in seconds, 0.001 .. 60")
+    dt_s = float(dt_s)
     params = params or load_params()
     extended = kind == "ext-bwd"
     comp = Components(params)
@@ -159,14 +195,28 @@ def build_model(kind: str = "ext-bwd", params: VehicleParamSet | None = None) ->
     u = ca.SX.sym("u", len(sig.u))
     v = ca.SX.sym("v", len(sig.v))
     p = ca.SX.sym("p", len(sig.p))
-    out = step_outputs(comp, extended, x, u, v, p)
+    out = step_outputs(comp, extended, x, u, v, p, dt_s)
     names_out = ["x_next", "margins"] + list(OUTPUT_NAMES)
     step = ca.Function("step_" + kind.replace("-", "_"), [x, u, v, p], [out[n] for n in names_out],
                        ["x", "u", "v", "p"], names_out)
-    return Model(name=kind, params=params, signature=sig, step=step, components=comp, extended=extended)
+    return Model(name=kind, params=params, signature=sig, step=step, components=comp, extended=extended,
+                 dt_s=dt_s)
 
 
-def step_outputs(c: Components, extended: bool, x, u, v, p, transients=None) -> dict:
+def battery_margin_expressions(params: VehicleParamSet, soc_next, current, disc) -> dict:
+    """The battery's bounds of eq. 39 as margins (>= 0 when kept), in ``MARGIN_NAMES`` order."""
+    b = params.battery
+    return {
+        "soc_min": soc_next - b.soc_min_fraction,
+        "soc_max": b.soc_max_fraction - soc_next,
+        "battery_discharge_current_a": b.max_discharge_current_a - current,
+        "battery_charge_current_a": current + b.max_charge_current_a,
+        "battery_power_discriminant_v2": disc,
+    }
+
+
+def step_outputs(c: Components, extended: bool, x, u, v, p, dt_s: float = DEFAULT_TIME_STEP_S,
+                 transients=None) -> dict:
     """The expressions of ``step``'s named outputs (``x_next``, ``margins`` and ``OUTPUT_NAMES``)
     at the SX expressions ``x, u, v, p``, built from the components ``c``.
 
@@ -182,21 +232,22 @@ def step_outputs(c: Components, extended: bool, x, u, v, p, transients=None) -> 
     passes their convex combinations over lifted mode transitions.  The energy outputs
     (``e_mcl_j`` ...) stay those of ``x`` and ``u``.
     """
-    out, margins = _step_expressions(c, extended, x, u, v, p, transients)
+    out, margins = _step_expressions(c, extended, x, u, v, p, dt_s, transients)
     return {**out, "margins": ca.vertcat(*margins)}
 
 
-def _step_expressions(c: Components, extended: bool, x, u, v, p, transients=None):
-    """The model equations.  Returns (named outputs, list of margins in MARGIN_NAMES order)."""
+def _step_expressions(c: Components, extended: bool, x, u, v, p, td: float, transients=None):
+    """The model equations, discretised over ``td`` seconds.  Returns (named outputs, list of
+    margins in MARGIN_NAMES order)."""
     prm = c.params
     n = prm.n_gears
-    td = prm.sample_time_s
     io = prm.vehicle.final_drive_ratio
     h = ca.DM(c.ratios)
+    enc = Encoder(n, extended)
 
-    soc = x[0]
-    tau_eR, en = u[0], u[1]
-    g = u[2:2 + n]
+    xs, us = enc.split_x(x), enc.split_u(u)
+    soc = xs["soc"]
+    tau_eR, en, g = us["tau_eR_nm"], us["engine_on"], us["gear"]
     tau_w, omega_w, omega_w_prev = v[0], v[1], v[2]
     aux_w = p[0]
 
@@ -211,8 +262,8 @@ def _step_expressions(c: Components, extended: bool, x, u, v, p, transients=None
     e_mcl = e_sync_s = e_sync_r = e_mg = e_on = zero
     p_eng_inertia = zero
     if extended:
-        en_prev = x[1]
-        gp = x[2:2 + n]
+        en_prev = xs["engine_on_prev"]
+        gp = xs["gear_prev"]
         rc_scale, dyn_scale, inertia_scale = p[1], p[2], p[3]
         t = prm.transient
         gb = prm.gearbox
@@ -234,8 +285,9 @@ def _step_expressions(c: Components, extended: bool, x, u, v, p, transients=None
         engine_stays = en * en_prev
         shift_no_m = shift - sigma_m  # >= 0 also between one-hot points
 
-        # eq. 16 and Appendix C: five transient modes
-        r_c = rc_scale * (engine_start * (same_gear * t.rc_engine_on_fraction
+        # eq. 16 and Appendix C: five transient modes.  The fractions are of the step they were
+        # set for (rc_reference_step_s); the dead times they stand for do not change with T_d.
+        r_c = rc_scale * (t.rc_reference_step_s / td) * (engine_start * (same_gear * t.rc_engine_on_fraction
                                           + sigma_m * t.rc_engine_on_shift_m_fraction
                                           + shift_no_m * t.rc_engine_on_shift_no_m_fraction)
                           + engine_stays * (sigma_m * t.rc_shift_m_fraction
@@ -284,15 +336,11 @@ def _step_expressions(c: Components, extended: bool, x, u, v, p, transients=None
     fuel_kg = en * c.fuel_map(omega_mg, tau_e) * td
     p_el = c.mg_electric_power(omega_mg, tau_mg)
     p_batt = p_el + aux_w
-    soc_next, current, u_oc, r_batt, disc = c.battery(soc, p_batt)
+    current, u_oc, r_batt, disc, soc_rate = c.battery(soc, p_batt)
+    soc_next = soc + td * soc_rate  # eq. 6, forward Euler over the step
 
-    b = prm.battery
     margins = {
-        "soc_min": soc_next - b.soc_min_fraction,
-        "soc_max": b.soc_max_fraction - soc_next,
-        "battery_discharge_current_a": b.max_discharge_current_a - current,
-        "battery_charge_current_a": current + b.max_charge_current_a,
-        "battery_power_discriminant_v2": disc,
+        **battery_margin_expressions(prm, soc_next, current, disc),
         "engine_torque_max_nm": en * c.engine_max_torque(omega_e) - tau_eR,
         "engine_torque_min_nm": tau_eR,
         "engine_speed_min_radps": en * (omega_e - c.omega_idle),

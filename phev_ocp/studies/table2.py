@@ -45,7 +45,7 @@ def reproduce_table2(args) -> int:
             wall = time.perf_counter() - t0
             s, m = res.summary, res.metadata
             v = prob.inputs.v
-            dt = prob.model.params.sample_time_s
+            dt = prob.model.dt_s
             wheel_kwh = float(np.sum(np.maximum(v[0] * v[1], 0.0)) * dt / 3.6e6)
             tr = res.trajectory
             dyn_kwh = float(np.sum(tr["p_dyn_loss_kw"]) * dt / 3600.0) if "p_dyn_loss_kw" in tr else None
