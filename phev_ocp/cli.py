@@ -16,7 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .progress import note, set_quiet
+from .fileio import check_output_dir
+from .progress import set_quiet
+from .report import print_summary
 
 
 class _Parser(argparse.ArgumentParser):
@@ -33,18 +35,41 @@ def cmd_cycles(args) -> int:
 
 
 def _parse_point(text: str, names: list[str], what: str) -> dict[str, float]:
+    import math
+
     out = {}
     for item in filter(None, (t.strip() for t in text.split(","))):
         if "=" not in item:
             raise InputError("--eval", what, item, "name=value pairs separated by commas")
-        k, v = item.split("=", 1)
-        if k.strip() not in names:
-            raise InputError("--eval", what, k.strip(), "one of " + ", ".join(names))
+        k, v = (t.strip() for t in item.split("=", 1))
+        if k not in names:
+            raise InputError("--eval", what, k, "one of " + ", ".join(names))
+        if k in out:
+            raise InputError("--eval", k, v, "each name once")
         try:
-            out[k.strip()] = float(v)
+            val = float(v)
         except ValueError:
-            raise InputError("--eval", k.strip(), v, "a number") from None
+            raise InputError("--eval", k, v, "a number") from None
+        if not math.isfinite(val):
+            raise InputError("--eval", k, v, "a finite number")
+        out[k] = val
     return out
+
+
+def _eval_checks(model, pt: dict[str, float]) -> None:
+    """Integer gears in range, indicators in [0, 1], a SoC fraction, a speed >= 0."""
+    n = model.n_gears
+    for name in ("gear", "gear_prev"):
+        if name in pt and (not float(pt[name]).is_integer() or not 1 <= pt[name] <= n):
+            raise InputError("--eval", name, pt[name], f"a whole gear number 1..{n}")
+    for name in ("engine_on", "engine_on_prev"):
+        if name in pt and not 0.0 <= pt[name] <= 1.0:
+            raise InputError("--eval", name, pt[name], "an engine status in [0, 1] (0 off, 1 on)")
+    if "soc" in pt and not 0.0 < pt["soc"] < 1.0:
+        raise InputError("--eval", "soc", pt["soc"], "a SoC fraction in (0, 1)")
+    for name in ("speed_kmh", "speed_prev_kmh"):
+        if name in pt and not 0.0 <= pt[name] <= 300.0:
+            raise InputError("--eval", name, pt[name], "a speed in km/h, 0 .. 300")
 
 
 EVAL_KEYS = ["soc", "engine_on_prev", "gear_prev", "tau_eR_nm", "engine_on", "gear", "speed_kmh",
@@ -56,6 +81,13 @@ def cmd_inspect(args) -> int:
     from .params import describe, load_params
 
     params = load_params(args.params) if args.params else load_params()
+    if args.jacobian:
+        jac = Path(args.jacobian)
+        if jac.is_dir():
+            raise InputError("--jacobian", "--jacobian", args.jacobian, "a PNG file path (this is a folder)")
+        check_output_dir(jac.parent if str(jac.parent) else ".", "--jacobian")
+    if args.codegen:
+        check_output_dir(args.codegen, "--codegen")
     model = build_model(args.model, params)
     sig = model.signature
     print(f"model {model.name}: step(x, u, v, p) -> x_next, margins, {len(OUTPUTS)} named outputs")
@@ -82,14 +114,20 @@ def cmd_inspect(args) -> int:
         _plot_jacobian(model, Path(args.jacobian))
         print(f"  jacobian sparsity written to {args.jacobian}")
     if args.codegen:
+        import tempfile
+
+        import casadi as ca
+
         out = Path(args.codegen)
         out.mkdir(parents=True, exist_ok=True)
         cname = f"{model.step.name()}.c"
-        model.step.generate(cname, {"with_header": True})
-        Path(cname).replace(out / cname)
-        hname = cname[:-2] + ".h"
-        if Path(hname).exists():
-            Path(hname).replace(out / hname)
+        # generated in a private folder inside DIR, then renamed: nothing is written elsewhere
+        with tempfile.TemporaryDirectory(dir=out, prefix=".codegen.") as tmp:
+            cg = ca.CodeGenerator(cname, {"with_header": True})
+            cg.add(model.step)
+            cg.generate(str(Path(tmp)) + "/")
+            for f in Path(tmp).iterdir():
+                f.replace(out / f.name)
         print(f"  C code written to {out / cname}")
     if args.eval is not None:
         _eval_point(model, args.eval)
@@ -114,32 +152,28 @@ def _plot_jacobian(model, path: Path) -> None:
     ax.set_ylabel("outputs (x_next, margins, named outputs)")
     ax.set_title(f"{model.name}: Jacobian sparsity ({jac.nnz()} nonzeros)")
     fig.tight_layout()
-    from .results import atomic_write
+    from .fileio import atomic_write
 
     atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=100, format="png"))
     plt.close(fig)
 
 
 def _eval_point(model, text: str) -> None:
+    from .models.inputs import point_inputs
+
     pt = _parse_point(text, EVAL_KEYS, "--eval")
-    c = model.components
-    rw = model.params.vehicle.wheel_radius_m
-    dt = model.dt_s
-    v_kmh = pt.get("speed_kmh", 30.0)
-    v_prev = pt.get("speed_prev_kmh", v_kmh - pt.get("accel_mps2", 0.0) * 3.6 * dt)
-    accel = pt.get("accel_mps2", (v_kmh - v_prev) / 3.6 / dt)
-    grade = np.arctan(pt.get("grade_pct", 0.0) / 100.0)
-    tau_w = pt.get("tau_w_nm", float(c.road_load(v_kmh / 3.6, accel, grade, 0.0)))
+    _eval_checks(model, pt)
     gear = int(pt.get("gear", 6))
     gear_prev = int(pt.get("gear_prev", gear))
-    for name, g in (("gear", gear), ("gear_prev", gear_prev)):
-        if not 1 <= g <= model.n_gears:
-            raise InputError("--eval", name, g, f"a gear 1..{model.n_gears}")
-    x = model.x_vector(pt.get("soc", 0.3), pt.get("engine_on_prev", 1.0), gear_prev)
-    u = model.u_vector(pt.get("tau_eR_nm", 0.0), pt.get("engine_on", 1.0), gear)
-    v = np.array([tau_w, v_kmh / 3.6 / rw, v_prev / 3.6 / rw])
+    x = model.encoder.x(pt.get("soc", 0.3), pt.get("engine_on_prev", 1.0), gear_prev)
+    u = model.encoder.u(pt.get("tau_eR_nm", 0.0), pt.get("engine_on", 1.0), gear)
+    v = point_inputs(model, speed_kmh=pt.get("speed_kmh", 30.0), speed_prev_kmh=pt.get("speed_prev_kmh"),
+                     accel_mps2=pt.get("accel_mps2"), grade_pct=pt.get("grade_pct", 0.0),
+                     tau_w_nm=pt.get("tau_w_nm"))
     res = model.evaluate(x, u, v)
-    print(f"  point: x={np.round(x, 4).tolist()}  u=(tau_eR={u[0]:g} Nm, engine_on={u[1]:g}, gear={gear})")
+    du = model.encoder.decode_u(u)
+    print(f"  point: x={np.round(x, 4).tolist()}  u=(tau_eR={du['tau_eR_nm']:g} Nm, "
+          f"engine_on={du['engine_on']:g}, gear={gear})")
     print(f"         v=(tau_w={v[0]:.1f} Nm, omega_w={v[1]:.3f} rad/s, omega_w_prev={v[2]:.3f} rad/s)")
     from .models import MARGIN_NAMES, OUTPUTS
 
@@ -192,27 +226,30 @@ def _demo_models(args) -> int:
 
 
 # ------------------------------------------------------------------------------------------
+MAX_SWEEP_RUNS = 10_000
+
+
 def _soc_sweep(spec: str) -> list[float]:
     try:
         a, b, c = (float(t) for t in spec.split(":"))
     except ValueError:
         raise InputError("--soc-final", "--soc-final", spec, "START:STOP:STEP, e.g. 0.28:0.32:0.01") from None
-    if c <= 0 or b < a or not (0 < a < 1 and 0 < b < 1):
+    if not all(np.isfinite([a, b, c])) or c <= 0 or b < a or not (0 < a < 1 and 0 < b < 1):
         raise InputError("--soc-final", "--soc-final", spec, "0 < START <= STOP < 1 and STEP > 0")
     n = int(np.floor((b - a) / c + 1e-9)) + 1
+    if n > MAX_SWEEP_RUNS:  # counted before anything is allocated
+        raise InputError("--soc-final", "--soc-final", spec,
+                         f"at most {MAX_SWEEP_RUNS} targets (this range has {n}); use a larger STEP")
     return [round(a + i * c, 10) for i in range(n)]
 
 
 def _solve_one(problem_path: str, sets: dict, soc_final, out_dir: str, quiet: bool, plots: bool):
-    from .problem import load_problem, solve
+    from .api import solve
 
     set_quiet(quiet)
     if soc_final is not None:
         sets = {**sets, "soc_final": soc_final}
-    prob = load_problem(problem_path, sets)
-    t0 = time.perf_counter()
-    res = solve(prob)
-    res.summary.setdefault("wall_s", time.perf_counter() - t0)
+    res = solve(problem_path, sets)
     res.write(out_dir, plots=plots)
     return res.to_json_dict()
 
@@ -221,21 +258,27 @@ def cmd_solve(args) -> int:
     from .problem import load_problem, parse_sets
 
     sets = parse_sets(args.set)
+    if args.jobs < 1:
+        raise InputError("--jobs", "--jobs", args.jobs, "a whole number of processes >= 1")
     targets = _soc_sweep(args.soc_final) if args.soc_final else None
-    load_problem(args.problem, sets)  # validate everything before any work or output
-    out = Path(args.out)
+    out = check_output_dir(args.out)
+    problem = load_problem(args.problem, sets)  # validated before any work or output, loaded once
     if targets:
+        import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
         rows = []
-        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+
+        # spawn, not fork: a forked child inherits the parent's OpenMP / numba thread pools
+        # with their locks held and can hang forever
+        with ProcessPoolExecutor(max_workers=args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
             futs = [pool.submit(_solve_one, args.problem, sets, s, str(out / f"soc_final_{s:.4f}"),
                                 True, not args.no_plots) for s in targets]
             from .progress import progress
 
             for f in progress(futs, desc="soc_final sweep"):
                 rows.append(f.result())
-        from .results import atomic_write_text
+        from .fileio import atomic_write_text
 
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_text(out / "sweep.json", json.dumps(rows, indent=2) + "\n")
@@ -247,20 +290,13 @@ def cmd_solve(args) -> int:
             print(f"soc_f={r.get('soc_target')}: {r['status']} fuel {r.get('fuel_l')} L, "
                   f"SoC(tf) {r.get('soc_final')}")
         return 0 if all(r["status"] == "ok" for r in rows) else 1
-    res = _solve_one(args.problem, sets, None, str(out), args.quiet, not args.no_plots)
-    _print_summary(res)
-    return 0 if res["status"] == "ok" else 1
+    from .api import solve
 
-
-def _print_summary(r: dict) -> None:
-    keys = ["status", "method", "model", "cycle", "fuel_l", "soc_initial", "soc_final", "n_engine_on",
-            "n_gear_shifts", "distance_km", "wall_s"]
-    for k in keys:
-        if k in r:
-            v = r[k]
-            print(f"{k:14s} {v:.4f}" if isinstance(v, float) else f"{k:14s} {v}")
-    if r.get("message"):
-        print(f"{'message':14s} {r['message']}")
+    res = solve(problem)
+    res.write(out, plots=not args.no_plots)
+    d = res.to_json_dict()
+    print_summary(d)
+    return 0 if d["status"] == "ok" else 1
 
 
 def cmd_registry(args) -> int:
@@ -277,9 +313,21 @@ def cmd_registry(args) -> int:
 
 
 def cmd_simulate(args) -> int:
-    from .simulate import run_simulate_command
+    """``phev-ocp simulate``: :func:`phev_ocp.api.simulate` with the command line's flags."""
+    from .problem import parse_sets
+    from .registry import CONTROLLERS, load_plugins
+    from .closed_loop import simulate_strategy
 
-    return run_simulate_command(args)
+    load_plugins()
+    CONTROLLERS.get(args.strategy, "--strategy", "--strategy")  # the command line's own flag names
+    if not (0.0 < args.soc_initial < 1.0):
+        raise InputError("--soc-initial", "--soc-initial", args.soc_initial, "a SoC fraction in (0, 1)")
+    out = check_output_dir(args.out)
+    res = simulate_strategy(args.strategy, args.model, args.cycle, args.soc_initial, parse_sets(args.set),
+                            source="--set")
+    res.write(out, plots=not args.no_plots and bool(res.trajectory))
+    print_summary(res.to_json_dict())
+    return 0 if res.ok else 1
 
 
 # ------------------------------------------------------------------------------------------
@@ -341,7 +389,14 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    return f"phev-ocp: warning: {message}\n"
+
+
 def main(argv: list[str] | None = None) -> int:
+    import warnings
+
+    warnings.formatwarning = _one_line_warning  # a warning is one line too, without a source line
     try:
         args = build_parser().parse_args(argv)
         set_quiet(args.quiet)

@@ -5,6 +5,7 @@ Bad input (a YAML file, a cycle file, a parameter, a CLI flag) raises
 """
 from __future__ import annotations
 
+import reprlib
 from pathlib import Path
 from typing import Any
 
@@ -29,10 +30,19 @@ class InputError(ValueError):
         self.field = field
         self.value = value
         self.allowed = allowed
-        text = repr(value)
-        if len(text) > 80:
-            text = text[:77] + "..."
+        text = _short_repr(value)
         super().__init__(f"{self.source}: {field} = {text}: {allowed}")
+
+
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxstring, _REPR.maxother = 3, 77, 77
+_REPR.maxdict = _REPR.maxlist = _REPR.maxtuple = _REPR.maxset = 6
+
+
+def _short_repr(value: Any) -> str:
+    """``repr`` cut to one short line; bounded work whatever the value's size or nesting."""
+    text = _REPR.repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
 
 
 def project_root() -> Path:

@@ -528,6 +528,8 @@ def _to_raw(ps: VehicleParamSet) -> dict[str, Any]:
 
 def _set_dotted(raw: dict, key: str, value: Any, src: str) -> None:
     parts = key.split(".")
+    if key == "sample_time_s":
+        raise InputError(src, key, value, "not a vehicle parameter: the step length T_d is the problem's time_step_s")
     if len(parts) == 1 and parts[0] in _TOP:
         raw[parts[0]] = value
         return
@@ -546,8 +548,40 @@ def _set_dotted(raw: dict, key: str, value: Any, src: str) -> None:
         raw[group][name] = value
 
 
-def load_params(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None
-                ) -> VehicleParamSet:
+#: Ranges outside which a value is accepted but almost surely a mistake (a unit slip, a typo):
+#: ``load_params`` warns, naming the range.  Wide on purpose: a city bus to a small car.
+PLAUSIBLE = {
+    "vehicle.mass_kg": (500.0, 60000.0),
+    "vehicle.wheel_radius_m": (0.15, 1.0),
+    "vehicle.frontal_area_m2": (1.0, 15.0),
+    "battery.cell_capacity_ah": (0.5, 500.0),
+    "battery.cells_in_series_count": (10, 1000),
+    "engine.inertia_kgm2": (0.01, 20.0),
+}
+
+
+def plausibility_warnings(ps: "VehicleParamSet") -> list[str]:
+    """One message per value of ``PLAUSIBLE`` outside its range."""
+    flat = ps.flat()
+    out = []
+    for key, (lo, hi) in PLAUSIBLE.items():
+        val = flat.get(key)
+        if isinstance(val, (int, float)) and not lo <= val <= hi:
+            out.append(f"{ps.source}: {key} = {val:g} is outside the plausible range {lo:g} .. {hi:g}; "
+                       "check its unit")
+    return out
+
+
+def _warned(ps: "VehicleParamSet") -> "VehicleParamSet":
+    import warnings
+
+    for msg in plausibility_warnings(ps):
+        warnings.warn(msg, UserWarning, stacklevel=3)
+    return ps
+
+
+def load_params(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None,
+                overrides_source: str | Mapping[str, str] | None = None) -> VehicleParamSet:
     """Load a vehicle parameter set.
 
     Parameters
@@ -558,6 +592,9 @@ def load_params(path: str | Path | None = None, overrides: Mapping[str, Any] | N
     overrides : mapping, optional
         ``{"group.key": value}`` single-value overrides (e.g. from a problem file); an overridden
         value is marked ``estimated`` with a note of the old value.
+    overrides_source : str or mapping, optional
+        Where the overrides came from (a problem file, ``--set``), or that per key: an error in
+        an overridden value names it instead of the parameter file.
 
     Returns
     -------
@@ -571,11 +608,23 @@ def load_params(path: str | Path | None = None, overrides: Mapping[str, Any] | N
     """
     src = Path(path) if path is not None else DEFAULT_PARAMS_FILE
     raw = read_yaml_mapping(src, "YAML parameter file")
-    if overrides:
-        raw = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in raw.items()}
-        for key, value in overrides.items():
-            _set_dotted(raw, key, value, str(src))
-    return _build(raw, src, base_dir=src.parent)
+    if not overrides:
+        return _warned(_build(raw, src, base_dir=src.parent))
+
+    def origin(key: str) -> str:
+        if isinstance(overrides_source, Mapping):
+            return str(overrides_source.get(key, src))
+        return str(overrides_source or src)
+
+    raw = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in raw.items()}
+    for key, value in overrides.items():
+        _set_dotted(raw, key, value, origin(key))
+    try:
+        return _warned(_build(raw, src, base_dir=src.parent))
+    except InputError as exc:
+        if exc.field in overrides:  # a bad overridden value: name where it came from
+            raise InputError(origin(exc.field), exc.field, exc.value, exc.allowed) from None
+        raise
 
 
 def describe(ps: VehicleParamSet) -> list[tuple[str, Any, str, str, str]]:

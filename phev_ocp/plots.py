@@ -19,18 +19,19 @@ from pathlib import Path
 import numpy as np
 
 
-def _plt():
+def _plt(headless: bool = True):
     import matplotlib
 
-    matplotlib.use("Agg")
+    if headless:  # files only: no display needed (a notebook keeps its own backend)
+        matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     return plt
 
 
-def _save(fig, path: Path) -> Path:
+def _save_png(fig, path: Path) -> Path:
     """Lay out, write atomically (temporary file in the same folder, then rename), close."""
-    from .results import atomic_write
+    from .fileio import atomic_write
 
     fig.tight_layout()
     try:
@@ -76,26 +77,35 @@ def bsfc_grid(model, n_speed: int = 80, n_torque: int = 80):
     return rpm, tq, bsfc, tmax
 
 
-def plot_result(result, out_dir, model=None) -> list[Path]:
-    """Write the PNG plots of ``result`` into ``out_dir``; returns the paths written.
+def plot_result(result, out_dir=None, model=None) -> list:
+    """The standard plots of ``result``: PNG files in ``out_dir``, or figures.
 
     Parameters
     ----------
     result : Result
         Any result whose trajectory has the standard columns (missing columns skip a plot).
-    out_dir : str or Path
+    out_dir : str or Path, optional
+        Write ``soc.png``, ``fuel.png``, ``gear_engine.png`` and ``bsfc.png`` there and return
+        their paths.  Without it, return the matplotlib figures (for a notebook).
     model : Model, optional
         For the BSFC map; default: the built-in model named by ``result.model``.
     """
-    plt = _plt()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = None if out_dir is None else Path(out_dir)
+    plt = _plt(headless=out is not None)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
     tr = result.trajectory
     if not tr or "time_s" not in tr:
         return []
     t = np.asarray(tr["time_s"], dtype=float)
-    written: list[Path] = []
+    written: list = []
     title = _title(result)
+
+    def _save(fig, name: str):  # a file, or the figure itself without out_dir
+        if out is None:
+            fig.tight_layout()
+            return fig
+        return _save_png(fig, out / name)
 
     if "soc" in tr:
         fig, ax = plt.subplots(figsize=(9, 3.6))
@@ -105,13 +115,13 @@ def plot_result(result, out_dir, model=None) -> list[Path]:
             ax.axhline(tgt * 100.0, color="k", ls="--", lw=0.8, label="SoC target")
             ax.legend(loc="best")
         _time_axes(ax, "SoC [%]", title)
-        written.append(_save(fig, out / "soc.png"))
+        written.append(_save(fig, "soc.png"))
 
     if "fuel_g" in tr:
         fig, ax = plt.subplots(figsize=(9, 3.6))
         ax.plot(t, np.cumsum(np.asarray(tr["fuel_g"], dtype=float)), lw=1.2, color="C3")
         _time_axes(ax, "cumulative fuel [g]", title)
-        written.append(_save(fig, out / "fuel.png"))
+        written.append(_save(fig, "fuel.png"))
 
     if "gear" in tr and "engine_on" in tr:
         fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 4.8), sharex=True,
@@ -129,7 +139,7 @@ def plot_result(result, out_dir, model=None) -> list[Path]:
         a2.set_yticks([0, 1])
         a2.set_xlabel("time [s]")
         a2.grid(alpha=0.3)
-        written.append(_save(fig, out / "gear_engine.png"))
+        written.append(_save(fig, "gear_engine.png"))
 
     if "engine_speed_rpm" in tr and "engine_torque_nm" in tr:
         try:
@@ -155,5 +165,5 @@ def plot_result(result, out_dir, model=None) -> list[Path]:
         ax.set_title("BSFC [g/kWh] -- " + title, fontsize=9)
         ax.legend(loc="lower right", fontsize=8)
         ax.grid(alpha=0.3)
-        written.append(_save(fig, out / "bsfc.png"))
+        written.append(_save(fig, "bsfc.png"))
     return written

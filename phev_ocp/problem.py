@@ -14,6 +14,7 @@ A problem says *what* to solve::
     gear_initial: 1
     horizon_steps: 60        # solve only the first N steps
     time_step_s: 1.0         # T_d: the cycle is resampled to it and the model discretised with it
+    max_speed_deficit_kmh: 2 # a run lagging the cycle by more is infeasible (the bus cannot drive it)
 
 A preset says *how*: ``method: dp`` plus that method's options.  ``--set key=value`` overrides a
 problem key, or a preset option as ``solver.KEY=value``.
@@ -42,6 +43,7 @@ PROBLEM_KEYS = {
     "gear_initial": "a gear number",
     "horizon_steps": "a positive whole number of steps",
     "time_step_s": "the step length T_d in seconds, 0.001 .. 60 (default 1, the paper's)",
+    "max_speed_deficit_kmh": "the largest lag behind the cycle's speed with which a run is ok, km/h >= 0 (default 2)",
     "name": "a label",
     "description": "free text",
 }
@@ -147,17 +149,42 @@ def _check_fraction(src, key, value):
     return float(value)
 
 
-def build_problem(data: Mapping[str, Any], source: str | Path = "<problem>",
-                  base_dir: Path | None = None, models_cache: dict | None = None) -> Problem:
-    """Validate a problem mapping and build model, cycle and inputs."""
+def _load_problem_cycle(cyc: str, base_dir: Path, src: str, dt: float):
+    """A built-in cycle by name, or a CSV path relative to the problem file (never the current
+    folder); errors name the problem file."""
     from .cycles import BUILTIN_CYCLES, load_cycle
+
+    if cyc in BUILTIN_CYCLES:
+        return load_cycle(cyc, dt_s=dt)
+    path = Path(cyc)
+    if not path.is_absolute():
+        path = base_dir / path
+    if not path.is_file():
+        raise InputError(src, "cycle", cyc, "a built-in cycle (" + ", ".join(sorted(BUILTIN_CYCLES)) +
+                         f") or an existing CSV file (looked for {path})")
+    return load_cycle(path, dt_s=dt)
+
+
+def build_problem(data: Mapping[str, Any], source: str | Path = "<problem>",
+                  base_dir: Path | None = None, models_cache: dict | None = None,
+                  origins: Mapping[str, str] | None = None) -> Problem:
+    """Validate a problem mapping and build model, cycle and inputs.
+
+    ``origins`` names, per key (``param_overrides.GROUP.KEY`` included), where a value came
+    from when it was not the problem file itself (``--set``), for the error messages.
+    """
     from .models import MODEL_NAMES, build_model
-    from .models.inputs import external_inputs
+    from .models.inputs import DEFAULT_SPEED_DEFICIT_TOL_KMH, external_inputs
     from .models.powertrain import DEFAULT_TIME_STEP_S
     from .params import load_params
 
     src = str(source)
     base_dir = base_dir or Path(".")
+    origins = dict(origins or {})
+
+    def where(key: str) -> str:
+        return origins.get(key, src)
+
     for k in data:
         if k not in PROBLEM_KEYS:
             raise InputError(src, k, data[k], "unknown key; allowed: " + ", ".join(PROBLEM_KEYS))
@@ -166,21 +193,21 @@ def build_problem(data: Mapping[str, Any], source: str | Path = "<problem>",
             raise InputError(src, k, "missing", f"a required key ({PROBLEM_KEYS[k]})")
     model_name = data["model"]
     if model_name not in MODEL_NAMES:
-        raise InputError(src, "model", model_name, "one of " + ", ".join(MODEL_NAMES))
-    soc0 = _check_fraction(src, "soc_initial", data["soc_initial"])
-    socf = _check_fraction(src, "soc_final", data["soc_final"])
+        raise InputError(where("model"), "model", model_name, "one of " + ", ".join(MODEL_NAMES))
+    soc0 = _check_fraction(where("soc_initial"), "soc_initial", data["soc_initial"])
+    socf = _check_fraction(where("soc_final"), "soc_final", data["soc_final"])
     dt = data.get("time_step_s", DEFAULT_TIME_STEP_S)
     if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not 1e-3 <= float(dt) <= 60.0:
-        raise InputError(src, "time_step_s", dt, PROBLEM_KEYS["time_step_s"])
+        raise InputError(where("time_step_s"), "time_step_s", dt, PROBLEM_KEYS["time_step_s"])
     dt = float(dt)
     cyc = str(data["cycle"])
-    cyc_path = base_dir / cyc
-    cycle = load_cycle(cyc if cyc in BUILTIN_CYCLES or not cyc_path.is_file() else cyc_path, dt_s=dt)
+    cycle = _load_problem_cycle(cyc, base_dir, origins.get("cycle", src), dt)
     overrides = data.get("param_overrides") or {}
     if not isinstance(overrides, Mapping):
         raise InputError(src, "param_overrides", overrides, "a mapping group.key: value")
     ppath = data.get("params")
-    params = load_params(base_dir / ppath if ppath else None, overrides=overrides)
+    params = load_params(base_dir / ppath if ppath else None, overrides=overrides,
+                         overrides_source={k: origins.get(f"param_overrides.{k}", src) for k in overrides})
     key = (model_name, str(ppath), tuple(sorted((str(k), str(v)) for k, v in overrides.items())), dt)
     cache = models_cache if models_cache is not None else {}
     if key not in cache:
@@ -188,14 +215,14 @@ def build_problem(data: Mapping[str, Any], source: str | Path = "<problem>",
     model = cache[key]
     en0 = data.get("engine_on_initial", 0)
     if en0 not in (0, 1):
-        raise InputError(src, "engine_on_initial", en0, "0 or 1")
+        raise InputError(where("engine_on_initial"), "engine_on_initial", en0, "0 or 1")
     g0 = data.get("gear_initial", 1)
     if isinstance(g0, bool) or not isinstance(g0, int) or not 1 <= g0 <= params.n_gears:
-        raise InputError(src, "gear_initial", g0, f"a gear number 1..{params.n_gears}")
+        raise InputError(where("gear_initial"), "gear_initial", g0, f"a gear number 1..{params.n_gears}")
     if "horizon_steps" in data:
         hs = data["horizon_steps"]
         if isinstance(hs, bool) or not isinstance(hs, int) or hs < 1:
-            raise InputError(src, "horizon_steps", hs, "a positive whole number of steps")
+            raise InputError(where("horizon_steps"), "horizon_steps", hs, "a positive whole number of steps")
         t = np.asarray(cycle.time_s)[: hs + 1]
         from .cycles import Cycle
 
@@ -209,15 +236,19 @@ def build_problem(data: Mapping[str, Any], source: str | Path = "<problem>",
         opts = dict(solver_spec)
         preset = SolverPreset("inline", str(opts.pop("method")), opts, src)
     else:
-        preset = load_solver_preset(str(solver_spec), base_dir, src)
-    inputs = external_inputs(model, cycle)
+        preset = load_solver_preset(str(solver_spec), base_dir, where("solver"))
+    tol = data.get("max_speed_deficit_kmh", DEFAULT_SPEED_DEFICIT_TOL_KMH)
+    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0.0 <= float(tol) < float("inf"):
+        raise InputError(where("max_speed_deficit_kmh"), "max_speed_deficit_kmh", tol,
+                         PROBLEM_KEYS["max_speed_deficit_kmh"])
+    inputs = external_inputs(model, cycle, speed_deficit_tol_kmh=float(tol))
     return Problem(name=str(data.get("name", Path(src).stem)), source=src, cycle=cycle, model=model,
                    inputs=inputs, soc_initial=soc0, soc_final=socf, solver=preset,
                    engine_on_initial=int(en0), gear_initial=int(g0), raw=dict(data))
 
 
 def load_problem(path: str | Path, sets: Mapping[str, Any] | None = None,
-                 models_cache: dict | None = None) -> Problem:
+                 models_cache: dict | None = None, sets_label: str = "--set") -> Problem:
     """Load ``problems/*.yaml`` (or a path), apply ``--set`` overrides, and build it.
 
     ``sets`` keys are problem keys, or ``solver.OPTION`` for preset options.
@@ -229,18 +260,23 @@ def load_problem(path: str | Path, sets: Mapping[str, Any] | None = None,
             p = cand
     data = read_yaml_mapping(p)
     solver_sets = {}
+    origins = {}
     for k, v in (sets or {}).items():
         if k.startswith("solver."):
             solver_sets[k.split(".", 1)[1]] = v
         elif k.startswith("param_overrides."):
-            data.setdefault("param_overrides", {})
-            data["param_overrides"] = {**data["param_overrides"], k.split(".", 1)[1]: v}
+            base = data.get("param_overrides")
+            if base is not None and not isinstance(base, Mapping):
+                raise InputError(p, "param_overrides", base, "a mapping group.key: value")
+            data["param_overrides"] = {**(base or {}), k.split(".", 1)[1]: v}
+            origins[k] = f"{sets_label} {k}"
         else:
             if k not in PROBLEM_KEYS:
                 raise InputError("--set", k, v, "a problem key (" + ", ".join(PROBLEM_KEYS) +
                                  ") or solver.OPTION")
             data[k] = v
-    prob = build_problem(data, p, p.parent, models_cache)
+            origins[k] = f"{sets_label} {k}"
+    prob = build_problem(data, p, p.parent, models_cache, origins)
     if solver_sets:
         prob = replace(prob, solver=prob.solver.with_options(solver_sets))
     return prob

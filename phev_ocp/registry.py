@@ -1,11 +1,23 @@
 """Small name -> class registries that YAML files and CLI flags can name."""
 from __future__ import annotations
 
-from typing import Callable, Generic, TypeVar
+from typing import Any, Callable, Generic, Mapping, Protocol, TypeVar, runtime_checkable
 
 from .errors import InputError
 
 T = TypeVar("T")
+
+
+@runtime_checkable
+class SolverMethod(Protocol):
+    """What ``method:`` in a solver preset names: built from the preset's options (bad options
+    raise :class:`InputError`), then ``solve(problem) -> Result``, which never raises on a solver
+    failure (the Result's status says it).  ``from_options`` is a classmethod."""
+
+    @classmethod
+    def from_options(cls, options: Mapping[str, Any], source: str = "<preset>") -> "SolverMethod": ...
+
+    def solve(self, problem) -> Any: ...
 
 
 class Registry(Generic[T]):
@@ -42,10 +54,10 @@ class Registry(Generic[T]):
         return name in self._entries
 
 
-#: Solver methods (``method:`` in a ``solvers/*.yaml`` preset) -> class with
-#: ``from_options(options: dict, source: str)`` and ``solve(problem) -> Result``.
+#: Solver methods (``method:`` in a ``solvers/*.yaml`` preset) -> a :class:`SolverMethod` class.
 SOLVERS: Registry = Registry("solver method")
-#: Controllers (``--strategy``) -> class with ``step(state, preview) -> action``.
+#: Controllers (``--strategy``) -> a class implementing :class:`phev_ocp.controllers.base.Controller`
+#: (``reset(state)``, ``step(state, preview) -> Action``, ``prepare(run, options)``).
 CONTROLLERS: Registry = Registry("strategy")
 #: ``phev-ocp reproduce TARGET`` -> function(args) -> int
 REPRODUCE: Registry = Registry("reproduce target")

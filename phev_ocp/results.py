@@ -1,25 +1,28 @@
 """The one result type of every solver and controller, and its files.
 
 ``Result`` holds per-step trajectories, a summary and metadata.  ``Result.write(DIR)`` writes
-``result.json`` (status, summary, metadata) and ``trajectory.csv``; every file is written to a
-temporary name and renamed, so an interrupted run leaves no partial output.
+``result.json`` (status, summary, metadata), ``trajectory.csv`` and the plots into a temporary
+sibling folder that then replaces ``DIR`` whole (:func:`phev_ocp.fileio.staged_dir`), so an
+interrupted run leaves the previous complete run or nothing, never a mix.
 
-:func:`rollout` re-simulates a control sequence through a model's ``step`` (one
-``mapaccum`` call over the horizon) and is how every method turns its controls into a Result,
-so reported fuel and SoC always come from the model itself.
+:func:`result_from_log` builds a Result from what a plant reported
+(:class:`phev_ocp.plants.base.PlantLog`); :func:`result_from_controls` is how every method turns
+its open-loop controls into a Result: through a backward plant of its model, re-simulated in one
+batched call, so reported fuel and SoC always come from the model itself.
 """
 from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import casadi as ca
 import numpy as np
+
+from .fileio import atomic_write, atomic_write_text, staged_dir  # noqa: F401  (atomic_write: studies)
+from .plants.backward import BackwardPlant, rollout  # noqa: F401  (rollout: methods re-simulate through it)
+from .plants.base import PlantLog
 
 STATUSES = ("ok", "infeasible", "failed")
 
@@ -72,17 +75,43 @@ class Result:
                           "metadata": self.metadata})
 
     def write(self, out_dir: str | Path, plots: bool = True) -> list[Path]:
-        """Write ``result.json``, ``trajectory.csv`` and (optionally) PNG plots into ``out_dir``."""
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        written = [atomic_write_text(out / "result.json", json.dumps(self.to_json_dict(), indent=2) + "\n")]
-        if self.trajectory:
-            written.append(atomic_write_text(out / "trajectory.csv", trajectory_csv(self.trajectory)))
-        if plots and self.trajectory:
-            from .plots import plot_result
+        """Write ``result.json``, ``trajectory.csv`` and (optionally) PNG plots as one folder.
 
-            written.extend(plot_result(self, out))
-        return written
+        The folder is assembled aside and replaces ``out_dir`` whole; returns the final paths.
+        """
+        out = Path(out_dir)
+        with staged_dir(out) as tmp:
+            names = [atomic_write_text(tmp / "result.json", json.dumps(self.to_json_dict(), indent=2) + "\n").name]
+            if self.trajectory:
+                names.append(atomic_write_text(tmp / "trajectory.csv", trajectory_csv(self.trajectory)).name)
+            if plots and self.trajectory:
+                from .plots import plot_result
+
+                names.extend(p.name for p in plot_result(self, tmp))
+        return [out / n for n in names]
+
+    def plot(self, out_dir: str | Path | None = None) -> list:
+        """The standard plots of this Result (:func:`phev_ocp.plots.plot_result`): written as PNG
+        files into ``out_dir`` (returns their paths), or, without ``out_dir``, returned as
+        matplotlib figures (for a notebook)."""
+        from .plots import plot_result
+
+        return plot_result(self, out_dir)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The trajectory as named numpy arrays (one entry per step)."""
+        return {k: np.asarray(v) for k, v in self.trajectory.items()}
+
+    def to_pandas(self):
+        """The trajectory as a ``pandas.DataFrame`` (needs pandas, which phev-ocp does not
+        require)."""
+        try:
+            import pandas as pd
+        except ImportError:
+            raise ImportError("Result.to_pandas needs pandas: pip install pandas") from None
+        cols = [c for c in TRAJECTORY_COLUMNS if c in self.trajectory] + \
+            sorted(c for c in self.trajectory if c not in TRAJECTORY_COLUMNS)
+        return pd.DataFrame({c: np.asarray(self.trajectory[c]) for c in cols})
 
 
 def _jsonable(obj):
@@ -100,36 +129,6 @@ def _jsonable(obj):
     if isinstance(obj, (np.bool_,)):
         return bool(obj)
     return obj
-
-
-def atomic_write(path: Path, write) -> Path:
-    """Call ``write(tmp_path)`` on a temporary file beside ``path``, then rename it into place.
-
-    An interrupted or failing write leaves no partial output behind.
-    """
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name + ".", suffix=path.suffix or ".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        # mkstemp makes the file private (0600); the result should be as readable as any file
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
-
-
-def atomic_write_text(path: Path, text: str) -> Path:
-    """Write ``text`` to a temporary file beside ``path`` and rename it into place."""
-    return atomic_write(path, lambda tmp: Path(tmp).write_text(text))
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def trajectory_csv(traj: dict[str, np.ndarray]) -> str:
@@ -150,112 +149,107 @@ def _fmt(x) -> str:
 
 
 # ------------------------------------------------------------------------------------------
-# Re-simulation of a control sequence through the model
+# Results from what a plant reports; open-loop controls through a backward plant
 # ------------------------------------------------------------------------------------------
 def controls_matrix(model, tau_eR_nm, engine_on, gear) -> np.ndarray:
     """Stack per-step (tau_eR, engine status, 1-based gear) into the model's ``u`` columns."""
     return model.encoder.u(np.atleast_1d(tau_eR_nm), np.atleast_1d(engine_on), np.atleast_1d(gear))
 
 
-def rollout(model, inputs, x0, U, p=None) -> dict[str, np.ndarray]:
-    """Simulate ``U`` (nu x N) from ``x0`` through ``model.step``; returns named per-step outputs.
+def result_from_log(log: PlantLog, *, method: str, cycle: str | None = None, status: str = "ok",
+                    message: str = "", metadata: dict | None = None, summary_extra: dict | None = None,
+                    soc_target: float | None = None, feasibility_tol: float = 1e-6) -> Result:
+    """The standard Result (trajectory + summary) of what a plant reported.
 
-    ``x`` in the result is the state at the start of each step (nx x N) and ``x_final`` the last.
+    A run in which the plant reports a bound violated by more than ``feasibility_tol`` gets
+    ``status="infeasible"`` (never success), naming the first violated bound.  Engine starts and
+    gear shifts at step 0 count against the initial state where the plant knows the previous mode
+    (``log.info.previous_mode_known``); otherwise the engine counts as off before the cycle and
+    the first gear as no shift.
     """
-    n = U.shape[1]
-    p = model.default_p() if p is None else np.asarray(p, dtype=float)
-    key = ("mapaccum", n)
-    if key not in model._cache:
-        model._cache[key] = _accumulator(model).mapaccum("rollout", n)
-    res = model._cache[key](x0=np.asarray(x0, dtype=float), u=U, v=inputs.v[:, :n],
-                            p=np.tile(p[:, None], (1, n)))
-    out = {k: np.asarray(v) for k, v in res.items()}
-    xs = out.pop("x_next_acc")
-    out["x"] = np.hstack([np.asarray(x0, dtype=float).reshape(-1, 1), xs[:, :-1]])
-    out["x_final"] = xs[:, -1]
-    return out
-
-
-def _accumulator(model) -> ca.Function:
-    step = model.step
-    x = ca.MX.sym("x", model.nx)
-    u = ca.MX.sym("u", model.nu)
-    v = ca.MX.sym("v", 3)
-    p = ca.MX.sym("p", len(model.signature.p))
-    res = step(x=x, u=u, v=v, p=p)
-    names = [n for n in step.name_out() if n != "x_next"]
-    return ca.Function("acc", [x, u, v, p], [res["x_next"]] + [res[n] for n in names],
-                       ["x0", "u", "v", "p"], ["x_next_acc"] + names)
-
-
-def result_from_controls(model, inputs, x0, U, *, method: str, cycle: str, status: str = "ok",
-                         message: str = "", metadata: dict | None = None,
-                         summary_extra: dict | None = None, soc_target: float | None = None,
-                         feasibility_tol: float = 1e-6, p=None) -> Result:
-    """Re-simulate controls and build the standard Result (trajectory + summary).
-
-    A control sequence that violates a model margin by more than ``feasibility_tol`` is reported
-    with ``status="infeasible"`` (never as success), naming the first violated bound.  ``p`` are the
-    run-time parameters of the plant (default: ``model.default_p()``).
-    """
-    from .models.signature import MARGIN_NAMES
-
-    sim = rollout(model, inputs, x0, U, p=p)
-    prm = model.params
-    gear = np.argmax(U[2:], axis=0) + 1
-    en = U[1]
-    soc = sim["x"][0]
-    soc_final = float(sim["x_final"][0])
-    fuel_kg = sim["fuel_kg"].ravel()
+    info = log.info
+    c = log.columns()
+    n = log.n_steps
+    gear = c["gear"].astype(int)
+    en = c["engine_on"]
+    fuel_kg = c["fuel_kg"]
     traj = {
-        "time_s": inputs.time_s[: U.shape[1]],
-        "speed_kmh": inputs.speed_mps[: U.shape[1]] * 3.6,
-        "soc": soc,
+        "time_s": c["time_s"],
+        "speed_kmh": c["speed_mps"] * 3.6,
+        "soc": c["soc"],
         "gear": gear,
         "engine_on": en,
-        "engine_torque_ref_nm": U[0],
-        "engine_torque_nm": sim["tau_e_nm"].ravel(),
-        "mg_torque_nm": sim["tau_mg_nm"].ravel(),
-        "battery_power_kw": sim["p_batt_w"].ravel() / 1e3,
+        "engine_torque_ref_nm": c["tau_eR_nm"],
+        "engine_torque_nm": c["tau_e_nm"],
+        "mg_torque_nm": c["tau_mg_nm"],
+        "battery_power_kw": c["p_batt_w"] / 1e3,
         "fuel_g": fuel_kg * 1e3,
-        "engine_speed_rpm": sim["omega_e_radps"].ravel() * 30 / np.pi,
-        "mg_speed_rpm": sim["omega_mg_radps"].ravel() * 30 / np.pi,
-        "wheel_torque_nm": inputs.v[0, : U.shape[1]],
-        "brake_power_kw": sim["brake_power_w"].ravel() / 1e3,
-        "p_dyn_loss_kw": sim["p_dyn_loss_w"].ravel() / 1e3,
-        "r_c": sim["r_c"].ravel(),
+        "engine_speed_rpm": c["omega_e_radps"] * 30 / np.pi,
+        "mg_speed_rpm": c["omega_mg_radps"] * 30 / np.pi,
+        "wheel_torque_nm": c["wheel_torque_nm"],
+        "brake_power_kw": c["brake_power_w"] / 1e3,
+        "p_dyn_loss_kw": c["p_dyn_loss_w"] / 1e3,
+        "r_c": c["r_c"],
     }
-    margins = sim["margins"]
-    worst = margins.min(axis=1)
-    violated = [(MARGIN_NAMES[i], float(worst[i]), int(np.argmin(margins[i])))
-                for i in range(len(MARGIN_NAMES)) if worst[i] < -feasibility_tol]
-    en_prev0 = float(x0[1]) if model.extended else 0.0
+    margins = log.margins
+    worst = margins.min(axis=1) if n else np.zeros(len(info.margin_names))
+    violated = [(name, float(worst[i]), int(np.argmin(margins[i])))
+                for i, name in enumerate(info.margin_names) if worst[i] < -feasibility_tol]
+    init = log.initial_state
+    if info.previous_mode_known:
+        en_prev0, gear_prev0 = float(init.engine_on_prev), int(init.gear_prev)
+    else:
+        en_prev0, gear_prev0 = 0.0, int(gear[0]) if n else 0
     en_i = np.rint(en).astype(int)
-    starts = int(np.sum((en_i[1:] == 1) & (en_i[:-1] == 0)) + (en_i[0] == 1 and en_prev0 < 0.5))
-    gear_prev0 = int(np.argmax(x0[2:]) + 1) if model.extended else int(gear[0])
-    shifts = int(np.sum(gear[1:] != gear[:-1]) + (gear[0] != gear_prev0))
+    starts = int(np.sum((en_i[1:] == 1) & (en_i[:-1] == 0)) + (n > 0 and en_i[0] == 1 and en_prev0 < 0.5))
+    shifts = int(np.sum(gear[1:] != gear[:-1]) + (n > 0 and gear[0] != gear_prev0))
     summary = {
-        "fuel_l": float(fuel_kg.sum() / prm.engine.fuel_density_kg_per_l),
+        "fuel_l": float(fuel_kg.sum() / info.fuel_density_kg_per_l),
         "fuel_kg": float(fuel_kg.sum()),
-        "soc_initial": float(x0[0]),
-        "soc_final": soc_final,
+        "soc_initial": float(init.soc),
+        "soc_final": float(log.final_state.soc),
         "n_engine_on": starts,
         "n_gear_shifts": shifts,
-        "distance_km": float(inputs.distance_km),
-        "n_steps": int(U.shape[1]),
-        "n_saturated_steps": int(inputs.n_saturated),
-        "speed_deficit_kmh": float(inputs.speed_deficit_kmh),
+        "distance_km": float(np.sum(c["speed_mps"]) * info.dt_s / 1000.0),
+        "n_steps": int(n),
+        "n_saturated_steps": int(np.sum(c["saturated"])),
+        "speed_deficit_kmh": float(info.speed_deficit_kmh),
     }
     if soc_target is not None:
         summary["soc_target"] = float(soc_target)
     summary.update(summary_extra or {})
     meta = dict(metadata or {})
-    meta.setdefault("notices", list(inputs.notices))
+    meta.setdefault("notices", list(info.notices))
     if violated and status == "ok":
         name, val, k = violated[0]
         status = "infeasible"
         message = (message + "; " if message else "") + \
             f"re-simulation violates {name} by {val:.4g} at step {k} ({len(violated)} bounds violated)"
     meta["violated_bounds"] = [{"bound": n_, "worst": w_, "step": k_} for n_, w_, k_ in violated]
-    return Result(status=status, method=method, model=model.name, cycle=cycle, trajectory=traj,
-                  summary=summary, metadata=meta, message=message)
+    if info.speed_deficit_kmh > info.speed_deficit_tol_kmh and status == "ok":
+        # the plant could not follow the cycle: saturation within the tolerance is a notice,
+        # beyond it the run did not drive the cycle it was asked to
+        status = "infeasible"
+        message = (message + "; " if message else "") + (
+            f"the powertrain cannot drive this cycle: the speed lags it by {info.speed_deficit_kmh:.3g} km/h "
+            f"at step {info.worst_deficit_step} (max_speed_deficit_kmh = {info.speed_deficit_tol_kmh:g})")
+    return Result(status=status, method=method, model=info.name, cycle=info.cycle if cycle is None else cycle,
+                  trajectory=traj, summary=summary, metadata=meta, message=message)
+
+
+def result_from_controls(model, inputs, x0, U, *, method: str, cycle: str, status: str = "ok",
+                         message: str = "", metadata: dict | None = None,
+                         summary_extra: dict | None = None, soc_target: float | None = None,
+                         feasibility_tol: float = 1e-6, p=None) -> Result:
+    """The Result of open-loop controls ``U`` applied from ``x0`` to a :class:`BackwardPlant` of
+    ``model``: one batched re-simulation through ``model.step`` (:meth:`BackwardPlant.replay`),
+    then :func:`result_from_log`.
+
+    A control sequence that violates a model margin by more than ``feasibility_tol`` is reported
+    with ``status="infeasible"`` (never as success), naming the first violated bound.  ``p`` are the
+    run-time parameters of the plant (default: ``model.default_p()``).
+    """
+    plant = BackwardPlant(model, inputs, p)
+    log = plant.replay(model.encoder.state_of(x0), U)
+    return result_from_log(log, method=method, cycle=cycle, status=status, message=message, metadata=metadata,
+                           summary_extra=summary_extra, soc_target=soc_target, feasibility_tol=feasibility_tol)

@@ -7,6 +7,9 @@ import sys
 import pytest
 
 from phev_ocp.cli import main
+from phev_ocp.models import build_model
+
+EXT = build_model("ext-bwd")
 
 
 def test_cycles_lists_builtins(capsys):
@@ -40,7 +43,7 @@ def test_inspect_eval_prints_breakdown(capsys):
     out = capsys.readouterr().out
     for key in ("tau_is_nm", "omega_e_radps", "tau_mg_nm", "p_batt_w", "delta_tau_e_nm", "e_mcl_j",
                 "e_sync_s_j", "e_sync_r_j", "e_mg_sync_j", "e_e_on_j", "p_dyn_loss_w", "SX nodes",
-                "x (14)", "u (14)", "v (3)"):
+                f"x ({EXT.nx})", f"u ({EXT.nu})", "v (3)"):
         assert key in out, key
     line = next(ln for ln in out.splitlines() if ln.strip().startswith("e_e_on_j") and "=" in ln)
     assert float(line.split("=")[1].split()[0]) > 0  # an engine start was asked for

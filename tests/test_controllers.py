@@ -1,5 +1,6 @@
-"""RB+ECMS family: RB rules, GSD factor, ECMS argmin against an independent evaluation, the
-EXT-without-transients == BWD identity, and closed loops through the CLI."""
+"""RB+ECMS family: the Controller protocol over the registry, RB rules, GSD factor and timer,
+ECMS argmin against an independent evaluation, the EXT-without-transients == BWD identity, and
+closed loops through the CLI."""
 from __future__ import annotations
 
 import json
@@ -9,7 +10,8 @@ import numpy as np
 import pytest
 
 from phev_ocp.cli import main
-from phev_ocp.controllers.base import ControllerState, Preview
+from phev_ocp.controllers.base import Action, Controller, Preview, State
+from phev_ocp.controllers.candidates import candidate_grid, grid_modes
 from phev_ocp.controllers.ecms import RbEcms, RbEcmsExt, RbEcmsGsd, apply_discount, gsd_discount
 from phev_ocp.controllers.rule_based import (RuleBasedParams, battery_power_demand, engine_request,
                                              propulsion_demand)
@@ -33,6 +35,49 @@ def rb_ecms(params):
 def _v(speed_kmh, tau_w, accel=0.0, rw=0.481):
     w = speed_kmh / 3.6 / rw
     return np.array([tau_w, w, w - accel / rw])
+
+
+def _pv(v, k=0, time_s=0.0):
+    """A one-step preview of the column ``v``."""
+    return Preview(k=k, time_s=time_s, v=np.asarray(v, float).reshape(3, 1))
+
+
+# ---- the protocol --------------------------------------------------------------------------
+def test_every_registered_controller_implements_the_protocol(params):
+    from phev_ocp.registry import CONTROLLERS, load_plugins
+
+    load_plugins()
+    assert len(CONTROLLERS.names()) >= 4
+    for name in CONTROLLERS.names():
+        ctrl = CONTROLLERS.get(name)(params=params)
+        assert isinstance(ctrl, Controller), name
+        assert ctrl.name == name
+        assert isinstance(ctrl.horizon, int) and ctrl.horizon >= 1
+        assert ctrl.dt_s == ctrl.model.dt_s
+
+
+def test_the_protocol_check_can_fail():
+    class NoReset:
+        name, horizon, dt_s = "x", 1, 1.0
+
+        def step(self, state, preview):
+            return Action(0.0, 0, 1)
+
+    assert not isinstance(NoReset(), Controller)
+
+
+def test_grid_columns_follow_the_mode_conventions(rb_ecms):
+    """Engine off per gear first, then engine on per gear and torque level (models.modes)."""
+    g = rb_ecms.grid
+    n, L = rb_ecms.n, g.n_levels
+    assert g.n_columns == n + n * L
+    np.testing.assert_array_equal(g.engine_on[g.engine_off], 0)
+    np.testing.assert_array_equal(g.gear[g.engine_off], np.arange(1, n + 1))
+    np.testing.assert_array_equal(g.engine_on[g.engine_on_columns], 1)
+    np.testing.assert_array_equal(g.gear[g.engine_on_columns], np.repeat(np.arange(1, n + 1), L))
+    en, gear, level = grid_modes(n, g.n_side)
+    np.testing.assert_array_equal(level[g.engine_on_columns][:L], np.arange(-g.n_side, g.n_side + 1))
+    assert candidate_grid(rb_ecms.model, g.n_side) is g  # built once per model
 
 
 # ---- RB rules -------------------------------------------------------------------------------
@@ -68,7 +113,7 @@ def test_demand_includes_transmission_loss_from_model(rb_ecms, params):
     """P_d per gear equals tau_is * omega_MG of an independent model evaluation (eq. 3)."""
     m = build_model("bwd", params)
     v = _v(40.0, 4000.0)
-    c = rb_ecms.evaluate(ControllerState(k=0, time_s=0.0, soc=0.3), Preview(v=v))
+    c = rb_ecms.evaluate(State(soc=0.3), _pv(v))
     n = m.n_gears
     u = np.stack([m.u_vector(0.0, 0.0, g) for g in range(1, n + 1)], axis=1)
     ref = m.evaluate(np.full((1, n), 0.3), u, np.tile(v[:, None], (1, n)))
@@ -80,8 +125,8 @@ def test_demand_includes_transmission_loss_from_model(rb_ecms, params):
 def test_engine_kept_on_when_mg_cannot_deliver(rb_ecms):
     """Hill-start-like demand: P_e* inside the hysteresis band with the engine off before, so
     the plain rules say 'off', but no gear lets the M/G alone deliver it."""
-    st = ControllerState(k=0, time_s=0.0, soc=0.35, engine_on_prev=0, gear_prev=1)
-    pv = Preview(v=_v(2.0, 85000.0))
+    st = State(soc=0.35, engine_on_prev=0, gear_prev=1)
+    pv = _pv(_v(2.0, 85000.0))
     opts = dict(rb_ecms.options, soc_reference=0.30)  # e = -0.05 -> P_batt* = -36.8 kW
     ctrl = RbEcms(params=rb_ecms.params, options=opts, model=rb_ecms.model)
     c = ctrl.evaluate(st, pv)
@@ -93,13 +138,13 @@ def test_engine_kept_on_when_mg_cannot_deliver(rb_ecms):
 
 
 def test_engine_on_off_follow_hysteresis_in_controller(rb_ecms):
-    st = ControllerState(k=0, time_s=0.0, soc=0.30, engine_on_prev=0, gear_prev=8)
-    assert rb_ecms.step(st, Preview(v=_v(50.0, 700.0))).engine_on == 0    # ~20 kW
-    hi = rb_ecms.step(st, Preview(v=_v(50.0, 7000.0)))                      # ~200 kW
+    st = State(soc=0.30, engine_on_prev=0, gear_prev=8)
+    assert rb_ecms.step(st, _pv(_v(50.0, 700.0))).engine_on == 0    # ~20 kW
+    hi = rb_ecms.step(st, _pv(_v(50.0, 7000.0)))                      # ~200 kW
     assert hi.engine_on == 1
-    mid = Preview(v=_v(50.0, 1500.0))                                       # ~45 kW: band
+    mid = _pv(_v(50.0, 1500.0))                                       # ~45 kW: band
     assert rb_ecms.step(st, mid).engine_on == 0
-    assert rb_ecms.step(ControllerState(0, 0.0, 0.30, 1, 8), mid).engine_on == 1
+    assert rb_ecms.step(State(0.30, 1, 8), mid).engine_on == 1
 
 
 # ---- GSD --------------------------------------------------------------------------------------
@@ -119,14 +164,31 @@ def test_gsd_keeps_gear_that_plain_ecms_leaves(params):
     """With a fresh shift, r_f = 0.6 must make the current gear win where it was second best."""
     plain = RbEcms(params=params)
     gsd = RbEcmsGsd(params=params, options={"t_th_s": 5.0}, model=plain.model)
-    pv = Preview(v=_v(45.0, 6000.0))
-    best = plain.step(ControllerState(0, 0.0, 0.30, 1, 9), pv)
+    pv = _pv(_v(45.0, 6000.0), k=10, time_s=10.0)
+    best = plain.step(State(0.30, 1, 9), pv)
     other = next(g for g in range(12, 0, -1) if g != best.gear and
-                 plain.evaluate(ControllerState(0, 0.0, 0.30, 1, g), pv)["feasible"][
+                 plain.evaluate(State(0.30, 1, g), pv)["feasible"][
                      np.flatnonzero((plain.grid.gear == g) & (plain.grid.engine_on == 1))].any())
-    st = ControllerState(0, 0.0, 0.30, 1, other, time_since_shift_s=0.0)
+    st = State(0.30, 1, other)
+    gsd.reset(st)
+    gsd.last_shift_s = 10.0  # the controller shifted into `other` at the start of this step
     assert gsd.step(st, pv).gear == other
-    assert gsd.step(ControllerState(0, 0.0, 0.30, 1, other, math.inf), pv).gear == best.gear
+    gsd.reset(st)            # no shift yet: nothing to hold
+    assert gsd.step(st, pv).gear == best.gear
+
+
+def test_gsd_timer_is_the_controllers_own_state(params):
+    """A step that shifts starts the timer; a step in the same gear keeps it; reset clears it."""
+    gsd = RbEcmsGsd(params=params)
+    assert gsd.last_shift_s == -math.inf
+    pv = _pv(_v(45.0, 6000.0), k=3, time_s=3.0)
+    a = gsd.step(State(0.30, 1, 1), pv)
+    assert a.gear != 1 and gsd.last_shift_s == 3.0
+    assert gsd.time_since_shift(_pv(_v(45.0, 6000.0), k=5, time_s=5.0)) == 2.0
+    held = gsd.step(State(0.30, 1, a.gear), _pv(_v(45.0, 6000.0), k=4, time_s=4.0))
+    assert held.gear == a.gear and gsd.last_shift_s == 3.0
+    gsd.reset(State(0.30, 1, a.gear))
+    assert gsd.last_shift_s == -math.inf
 
 
 # ---- ECMS argmin -------------------------------------------------------------------------
@@ -159,15 +221,15 @@ def _eq8_independent(model, params, cols_u, x, v):
 ])
 def test_ecms_picks_minimum_of_eq8(params, kind, soc, speed, tau_w, en_prev, g_prev):
     ctrl = (RbEcms if kind == "bwd" else RbEcmsExt)(params=params)
-    st = ControllerState(0, 0.0, soc, en_prev, g_prev)
-    pv = Preview(v=_v(speed, tau_w, accel=0.3))
+    st = State(soc, en_prev, g_prev)
+    pv = _pv(_v(speed, tau_w, accel=0.3))
     c = ctrl.evaluate(st, pv)
     a = ctrl.step(st, pv)
     assert a.engine_on == 1
     on = np.flatnonzero(c["engine_on"] == 1)
     m = ctrl.model
     U = np.stack([m.u_vector(c["tau_eR_nm"][j], 1.0, int(c["gear"][j])) for j in on], axis=1)
-    cost, feas, _ = _eq8_independent(m, params, U, ctrl.state_vector(st), pv.v)
+    cost, feas, _ = _eq8_independent(m, params, U, ctrl.state_vector(st), pv.current)
     assert feas.any()
     j = int(np.argmin(np.where(feas, cost, np.inf)))
     assert (a.gear, a.tau_eR_nm) == (int(c["gear"][on[j]]), pytest.approx(c["tau_eR_nm"][on[j]]))
@@ -176,13 +238,13 @@ def test_ecms_picks_minimum_of_eq8(params, kind, soc, speed, tau_w, en_prev, g_p
 
 def test_electric_gear_is_eq9_argmin(params, rb_ecms):
     m = rb_ecms.model
-    st = ControllerState(0, 0.0, 0.30, 0, 6)
-    pv = Preview(v=_v(30.0, 1500.0))
+    st = State(0.30, 0, 6)
+    pv = _pv(_v(30.0, 1500.0))
     a = rb_ecms.step(st, pv)
     assert a.engine_on == 0 and a.tau_eR_nm == 0.0
     n = m.n_gears
     U = np.stack([m.u_vector(0.0, 0.0, g) for g in range(1, n + 1)], axis=1)
-    res = m.evaluate(np.full((1, n), 0.3), U, np.tile(pv.v[:, None], (1, n)))
+    res = m.evaluate(np.full((1, n), 0.3), U, np.tile(pv.v, (1, n)))
     cost = res["p_batt_w"].ravel() + res["p_batt_loss_w"].ravel()
     feas = np.all(res["margins"] >= -1e-6, axis=0)
     assert a.gear == int(np.argmin(np.where(feas, cost, np.inf))) + 1
@@ -191,18 +253,18 @@ def test_electric_gear_is_eq9_argmin(params, rb_ecms):
 def test_weighting_opens_and_closes_torque_window(rb_ecms, params):
     """e = 0: levels span [P_off/omega, tau_max]; |e| large: every level is tau* = P_e*/omega."""
     m = rb_ecms.model
-    pv = Preview(v=_v(50.0, 7000.0))
+    pv = _pv(_v(50.0, 7000.0))
     g = 10
     cols = np.flatnonzero((rb_ecms.grid.gear == g) & (rb_ecms.grid.engine_on == 1))
-    wide = rb_ecms.evaluate(ControllerState(0, 0.0, 0.30), pv)
+    wide = rb_ecms.evaluate(State(0.30), pv)
     omega = wide["omega_mg_radps"][g - 1]
     tmax = float(m.components.engine_max_torque(omega))
     assert wide["w"] == 1.0
     assert wide["tau_eR_nm"][cols].max() == pytest.approx(tmax)
     assert wide["tau_eR_nm"][cols].min() == pytest.approx(params.control.p_off_w / omega)
-    narrow = rb_ecms.evaluate(ControllerState(0, 0.0, 0.22), pv)   # e = 0.08 = 4 Delta_SoC
+    narrow = rb_ecms.evaluate(State(0.22), pv)   # e = 0.08 = 4 Delta_SoC
     assert narrow["w"] < 1e-6
-    tau_is = float(m.evaluate(m.x_vector(0.22), m.u_vector(0, 0, g), pv.v)["tau_is_nm"][0, 0])
+    tau_is = float(m.evaluate(m.x_vector(0.22), m.u_vector(0, 0, g), pv.current)["tau_is_nm"][0, 0])
     tau_star = min(max((tau_is * omega + 736e3 * 0.08) / omega, 30e3 / omega), tmax)
     np.testing.assert_allclose(narrow["tau_eR_nm"][cols], tau_star, rtol=1e-6)
 
@@ -227,23 +289,24 @@ def test_unknown_option_is_rejected(params):
 def test_ext_without_transients_equals_bwd(tmp_path, m_add_flag, scales):
     from phev_ocp.cycles import load_cycle
     from phev_ocp.models.inputs import external_inputs
-    from phev_ocp.simulate import simulate
+    from phev_ocp.plants.backward import BackwardPlant
+    from phev_ocp.closed_loop import simulate
 
     prm = load_params(overrides={"transient.include_m_add_flag": m_add_flag})
-    plant = build_model("bwd", prm)
+    model = build_model("bwd", prm)
     cyc = _short_cycle(tmp_path, 200)
-    inputs = external_inputs(plant, load_cycle(cyc))
-    x0 = plant.x_vector(0.3)
-    r_bwd = simulate(RbEcms(params=prm, model=plant), plant, inputs, x0)
+    plant = BackwardPlant(model, external_inputs(model, load_cycle(cyc)))
+    x0 = State(0.3)
+    r_bwd = simulate(RbEcms(params=prm, model=model), plant, x0)
     ext = RbEcmsExt(params=prm, options={"model_p": {s: 0.0 for s in scales}})
-    r_ext = simulate(ext, plant, inputs, x0)
+    r_ext = simulate(ext, plant, x0)
     assert r_bwd.summary["n_engine_on"] > 0 and r_bwd.summary["n_gear_shifts"] > 3
     for col in ("gear", "engine_on"):
         np.testing.assert_array_equal(r_ext.trajectory[col], r_bwd.trajectory[col])
     np.testing.assert_allclose(r_ext.trajectory["engine_torque_ref_nm"],
                                r_bwd.trajectory["engine_torque_ref_nm"], rtol=1e-9, atol=1e-6)
     # ... and with the transient terms on, the decisions differ
-    r_on = simulate(RbEcmsExt(params=prm), plant, inputs, x0)
+    r_on = simulate(RbEcmsExt(params=prm), plant, x0)
     assert not np.array_equal(r_on.trajectory["gear"], r_bwd.trajectory["gear"])
 
 
@@ -266,7 +329,6 @@ def test_simulate_cli(tmp_path, strategy):
     d = json.loads((out / "result.json").read_text())
     assert rc == (0 if d["status"] == "ok" else 1)
     assert d["method"] == strategy and d["model"] == "ext-bwd" and d["n_steps"] == 200
-    assert d["metadata"]["loop_vs_rollout_soc_max_abs"] < 1e-12
     header = (out / "trajectory.csv").read_text().splitlines()[0].split(",")
     for col in ("time_s", "soc", "gear", "engine_on", "fuel_g", "p_dyn_loss_kw", "r_c"):
         assert col in header
@@ -302,9 +364,10 @@ def test_bad_strategy_exit_code_2(tmp_path, capsys):
 # ---- ECMS with the DP costate --------------------------------------------------------------
 def test_ecms_dp_lambda_from_dp():
     from phev_ocp.controllers.ecms import EcmsDpLambda
+    from phev_ocp.plants.backward import BackwardPlant
     from phev_ocp.problem import load_problem
     from phev_ocp.registry import SOLVERS, load_plugins
-    from phev_ocp.simulate import simulate
+    from phev_ocp.closed_loop import simulate
 
     load_plugins()
     assert "dp" in SOLVERS
@@ -317,6 +380,6 @@ def test_ecms_dp_lambda_from_dp():
     assert np.mean(lam < 0) > 0.8
     # ~ -A_ek * (battery energy per unit SoC) in magnitude: 195 g/kWh * 19 kWh = 3.7 kg
     assert 1.0 < -np.median(lam) < 10.0
-    r = simulate(ctrl, prob.model, prob.inputs, prob.x0())
+    r = simulate(ctrl, BackwardPlant(prob.model, prob.inputs), prob.model.encoder.state_of(prob.x0()))
     assert r.method == "ecms-dp-lambda" and r.summary["n_steps"] == prob.n_steps
     assert set(r.trajectory) == set(dres.trajectory)

@@ -1,5 +1,6 @@
-"""Tests of the DP solver (phev_ocp.methods.dp): brute force, re-simulation, model ordering,
-infeasibility, option validation, CLI integration and a stored regression.
+"""Tests of the DP solver (phev_ocp.methods.dp: solver, value, options): brute force,
+re-simulation, model ordering, infeasibility, option validation, CLI integration and a stored
+regression.  The tabulation and the battery table: tests/test_dp_tabulate.py.
 
 Regression data: tests/data/dp_regression.csv.  Regenerate (only after an intended change of
 the model or the DP) with ``PHEV_OCP_REGEN=1 pytest tests/test_dp.py -k regression``.
@@ -69,12 +70,13 @@ def brute_force(prob, torque_levels=3):
         ctrl_sets.append(U)
         nu, ns = U.shape[1], X.shape[1]
         r = m.evaluate(np.repeat(X, nu, axis=1), np.tile(U, (1, ns)), np.tile(inp.v[:, k:k + 1], (1, ns * nu)))
-        ok = (r["margins"] >= -1e-9).all(axis=0) & (r["x_next"][0] >= SOC_LO) & (r["x_next"][0] <= SOC_HI)
+        soc_next = m.encoder.decode_x(r["x_next"])["soc"]
+        ok = (r["margins"] >= -1e-9).all(axis=0) & (soc_next >= SOC_LO) & (soc_next <= SOC_HI)
         keep = np.flatnonzero(ok)
         X = r["x_next"][:, keep]
         J = (np.repeat(J, nu) + r["fuel_kg"].ravel())[keep]
         hist = np.vstack([np.repeat(hist, nu, axis=1)[:, keep], (keep % nu)[None, :]])
-    Jt = J + K_F * (X[0] - prob.soc_final) ** 2
+    Jt = J + K_F * (m.encoder.decode_x(X)["soc"] - prob.soc_final) ** 2
     i = int(np.argmin(Jt))
     Ubest = np.stack([ctrl_sets[k][:, hist[k, i]] for k in range(n)], 1)
     return float(Jt[i]), Ubest
@@ -248,17 +250,17 @@ def test_cli_errors_are_one_line(capsys, tmp_path):
 
 
 def test_battery_feasibility_matches_model_margins():
-    """The DP's battery bounds (from the battery Function + limits) equal the step's margins."""
-    from phev_ocp.methods.dp import _battery_feasible, _check_structure, _eval_battery
+    """The DP's battery bounds (the model's battery margins) equal the step's margins."""
+    from phev_ocp.methods.dp import battery_columns, battery_feasible, check_structure
 
     p = load_problem(ROOT / "problems" / "hdudds_bwd.yaml", {"solver": "dp_fast", "horizon_steps": 5})
     m = p.model
-    _check_structure(m)  # raises if a tabulated output depended on SoC
+    check_structure(m)  # raises if a tabulated output depended on SoC
     rng = np.random.default_rng(1)
     n = 400
     soc = rng.uniform(0.2, 0.4, n)
     k = 3
-    u = np.stack([m.u_vector(t, 0.0, int(g)) for t, g in zip(np.zeros(n), rng.integers(1, 13, n))], 1)
+    u = m.encoder.u(np.zeros(n), 0.0, rng.integers(1, m.n_gears + 1, n))
     # the M/G alone on a range of wheel torques, plus an auxiliary load, covers feasible and
     # infeasible battery powers in both directions
     v = np.tile(p.inputs.v[:, k:k + 1], (1, n))
@@ -267,12 +269,12 @@ def test_battery_feasibility_matches_model_margins():
                                            "battery_power_discriminant_v2")]
     seen = set()
     for aux in (-300e3, 0.0, 300e3):
-        r = m.evaluate(soc[None, :], u, v, np.array([aux]))
-        batt = _eval_battery(m, soc, r["p_batt_w"].ravel())
-        ours = _battery_feasible(m, batt)
+        r = m.evaluate(m.encoder.x(soc), u, v, np.array([aux]))
+        batt = battery_columns(m, soc, r["p_batt_w"].ravel())
+        ours = battery_feasible(batt)
         theirs = (r["margins"][idx] >= -1e-9).all(axis=0)
         np.testing.assert_array_equal(ours, theirs)
-        np.testing.assert_allclose(batt["soc_next"], r["x_next"][0], rtol=0, atol=1e-15)
+        np.testing.assert_allclose(batt["soc_next"], m.encoder.decode_x(r["x_next"])["soc"], rtol=0, atol=1e-15)
         seen |= set(ours.tolist())
     assert seen == {True, False}
 

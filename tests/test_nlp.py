@@ -24,12 +24,16 @@ def test_bad_options_raise_input_error_naming_them():
     cls = SOLVERS.get("nlp-rounded")
     with pytest.raises(InputError, match="bogus"):
         cls.from_options({"bogus": 1}, "x.yaml")
-    with pytest.raises(InputError, match="min_dwell_steps"):
-        cls.from_options({"min_dwell_steps": 0}, "x.yaml")
+    with pytest.raises(InputError, match="max_rounding_attempts"):
+        cls.from_options({"max_rounding_attempts": 3}, "x.yaml")
+    # the pruned rounding and relaxation variants are gone, not silently accepted
+    for gone in ({"gear_rounding": "sur"}, {"min_dwell_steps": 3}):
+        with pytest.raises(InputError, match="unknown option"):
+            cls.from_options(gone, "x.yaml")
     with pytest.raises(InputError, match="warm_start"):
         SOLVERS.get("nlp-relaxed").from_options({"warm_start": "magic"}, "x.yaml")
-    with pytest.raises(InputError, match="relaxed_transients.*lifted, dropped or model"):
-        SOLVERS.get("nlp-relaxed").from_options({"relaxed_transients": "smooth"}, "x.yaml")
+    with pytest.raises(InputError, match="relaxed_transients.*dropped or lifted"):
+        SOLVERS.get("nlp-relaxed").from_options({"relaxed_transients": "model"}, "x.yaml")
 
 
 @pytest.mark.parametrize("preset, plugin, name, value, said", [
@@ -52,35 +56,9 @@ def test_an_option_the_solver_rejects_is_an_input_error_at_load_time(preset, plu
     assert solver.options["ipopt"] == {"max_iter": 5, "mu_strategy": "adaptive", "tol": 1e-6}
 
 
-def test_sum_up_rounding_respects_dwell_and_mask():
-    from phev_ocp.methods.nlp_rounding import dwell_lengths, ratio_rounding, sum_up_rounding
-
-    rng = np.random.default_rng(0)
-    w = rng.random((5, 200))
-    w /= w.sum(axis=0)
-    allowed = rng.random((5, 200)) > 0.2
-    allowed[0] = True  # always one option
-    for dwell in (1, 4):
-        c = sum_up_rounding(w, allowed, dwell)
-        assert allowed[c, np.arange(200)].all()
-        runs = dwell_lengths(c)
-        # a run may be cut short only where the mask forbids the held option
-        ends = np.cumsum(runs)[:-1]
-        short = runs[:-1] < dwell
-        assert all(not allowed[c[e - 1], e] for e in ends[short])
-    # plain SUR keeps the accumulated deviation bounded
-    c = sum_up_rounding(w, None, 1)
-    onehot = np.zeros_like(w)
-    onehot[c, np.arange(200)] = 1
-    assert np.abs(np.cumsum(w - onehot, axis=1)).max() < 5
-    h = np.array([3.0, 2.0, 1.5, 1.0])
-    g = ratio_rounding(np.eye(4)[:, [0, 0, 1, 3, 3]], h, np.ones((4, 5), bool), 1)
-    assert g.tolist() == [0, 0, 1, 3, 3]
-
-
 @pytest.mark.parametrize("name", ["hdudds_bwd", "hdudds_ext_bwd"])
 def test_relaxed_nlp_equals_model_at_one_hot_points(name):
-    from phev_ocp.methods.nlp_ocp import FUEL_SCALE, build_ocp
+    from phev_ocp.ocp.horizon import FUEL_SCALE, Terminal, horizon_ocp
 
     pr = _problem("ipopt_relaxed", 20, name)
     m, inp = pr.model, pr.inputs
@@ -92,15 +70,15 @@ def test_relaxed_nlp_equals_model_at_one_hot_points(name):
     U = controls_matrix(m, tau, en, gear)
     x0 = pr.x0()
     sim = rollout(m, inp, x0, U)
-    b = build_ocp(m, n, "relaxed")
+    b = horizon_ocp(m, n, "relaxed")
     soc_end = np.append(sim["x"][0, 1:], sim["x_final"][0])
-    w = b.layout.pack_w(soc_end, tau, np.zeros(n), en, U[2:])
-    p = b.layout.pack_p(inp.v, x0, m.default_p())
+    w = b.layout.w.pack(soc=soc_end, tau_eR_nm=tau, brake_w_nm=0.0, engine_on=en,
+                        gear_w=m.encoder.decode_u(U)["gear_weights"])
+    p = b.parameters(x0, inp.v, Terminal.exact(pr.soc_final))
     fg = ca.Function("fg", [b.nlp["x"], b.nlp["p"]], [b.nlp["f"], b.nlp["g"]])
     f, g = (np.asarray(a).ravel() for a in fg(w, p))
     assert f[0] * FUEL_SCALE == pytest.approx(sim["fuel_kg"].sum(), rel=1e-9, abs=1e-12)
-    mper = b.n_g // n
-    dyn = g[0::mper]
+    dyn = g[0::b.m_per]
     assert np.abs(dyn).max() < 1e-8  # the rollout's SoC satisfies the NLP's dynamics
 
 
@@ -111,27 +89,28 @@ def test_compiled_stage_derivatives_equal_casadi_ad_of_the_whole_nlp(name, kind,
     of the assembled NLP (which is what IPOPT would otherwise get), at a random interior point.
     The 5-step case runs without a C compiler (CasADi's virtual machine)."""
     from phev_ocp import codegen
-    from phev_ocp.methods.nlp_ocp import build_ocp
+    from phev_ocp.ocp.horizon import horizon_ocp
 
     if n == 5:
         monkeypatch.setattr(codegen, "compiled_functions", lambda *a, **k: None)
     pr = _problem("ipopt_relaxed", n, name)
     m, inp = pr.model, pr.inputs
     n = inp.n_steps
-    b = build_ocp(m, n, kind)
+    b = horizon_ocp(m, n, kind)
     assert b.derivatives.backend == ("casadi-vm" if n == 5 else "c")
     nlp, lay = b.nlp, b.layout
     rng = np.random.default_rng(3)
     w = rng.uniform(0.05, 0.9, nlp["x"].size1())
     en = rng.uniform(0.2, 0.8, n)
     gw = rng.dirichlet(np.ones(m.n_gears), n).T
-    x0 = m.x_vector(0.3, 1, 4) if m.extended else np.array([0.3])
+    x0 = m.encoder.x(0.3, 1, 4)
     # steps alternate between a point inside the maps' tables and points whose map arguments are
-    # clamped (hard braking at speed, high torque at crawl): the lifted maps of nlp_stage must
-    # match the model on both sides of the clamps
+    # clamped (hard braking at speed, high torque at crawl): the lifted maps of ocp.derivatives
+    # must match the model on both sides of the clamps
     v = np.tile(np.array([[900.0, -6000.0, 4000.0], [30.0, 95.0, 1.5], [29.0, 94.0, 1.4]]), (1, n))[:, :n]
-    p = lay.pack_p(v, x0, m.default_p(), *(() if kind != "fixed" else (en, gw)))
-    out = m.evaluate(m.x_vector(0.3), m.u_vector(0.0, 0.0, 1), v[:, 1])  # the braking step, gear 1
+    fixed = {} if kind != "fixed" else {"engine_on": en, "gear_w": gw}
+    p = lay.p.pack(v=v, x0=x0, p_model=m.default_p(), terminal=np.zeros(0), **fixed)
+    out = m.evaluate(m.encoder.x(0.3), m.encoder.u(0.0, 0.0, 1), v[:, 1])  # the braking step, gear 1
     om, tq = out["omega_mg_radps"].item(), out["tau_mg_nm"].item()
     clamped = np.asarray(ca.DM(m.components.maps["mg_electric_power"].arguments(om, tq))).ravel()
     assert not np.allclose(clamped, [om, tq])  # this step does exercise a clamp
@@ -208,6 +187,28 @@ def test_ext_bwd_relaxation_without_transients_converges_and_bounds_dp():
     assert dp.summary["fuel_l"] * 0.99 <= rounded.summary["fuel_l"] <= dp.summary["fuel_l"] * 1.03
     # Bonmin's integers must be optimal for the model itself: it keeps the transients
     assert solve(_problem("bonmin", n=4, name="hdudds_ext_bwd")).metadata["transients_dropped"] is False
+
+
+def test_dp_warm_start_cache_tells_parameter_sets_and_time_steps_apart(monkeypatch):
+    """A sweep in one process: the same cycle and targets with other parameters (or another
+    step length) must get its own DP, the same problem loaded again the cached one."""
+    import phev_ocp.problem as problem_mod
+    from phev_ocp.methods import nlp
+
+    monkeypatch.setattr(nlp, "_DP_CACHE", {})
+    calls = []
+    real = problem_mod.solve
+    monkeypatch.setattr(problem_mod, "solve", lambda pr: calls.append(pr) or real(pr))
+    base = _problem("nlp_rounded", 20)
+    r0 = nlp.dp_reference(base)
+    assert nlp.dp_reference(_problem("nlp_rounded", 20)) is r0 and len(calls) == 1
+    heavy = _problem("nlp_rounded", 20, **{"param_overrides.battery.aux_power_w": 9000.0})
+    assert heavy.model.params.battery.aux_power_w == 9000.0
+    r1 = nlp.dp_reference(heavy)
+    assert len(calls) == 2 and r1 is not r0
+    assert r1.summary["soc_final"] < r0.summary["soc_final"]  # the auxiliaries drain the battery
+    nlp.dp_reference(_problem("nlp_rounded", 20, time_step_s=0.5))
+    assert len(calls) == 3
 
 
 def test_costate_is_the_sensitivity_of_fuel_to_the_final_soc():

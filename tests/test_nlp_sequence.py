@@ -40,7 +40,7 @@ def _reference_costs(model, v, soc_traj, lam, n_tau):
     k1 = np.repeat(np.arange(n), G)
     g1 = np.tile(np.arange(1, G + 1), n)
     U1 = controls_matrix(model, np.zeros(k1.size), np.ones(k1.size), g1)
-    X1 = np.vstack([soc_traj[k1]] + ([U1[1:]] if ext else []))
+    X1 = model.encoder.x(soc_traj[k1], 1, g1)
     out1 = model.evaluate(X1, U1, v[:, k1])
     tmax = np.maximum(out1["margins"][MARGIN_NAMES.index("engine_torque_max_nm")], 0).reshape(n, G)
     lv = np.linspace(0, 1, n_tau)
@@ -51,10 +51,7 @@ def _reference_costs(model, v, soc_traj, lam, n_tau):
     e, g = c // G, c % G + 1
     tau = np.where(e == 1, lv[l] * tmax[k, g - 1], 0.0)
     U = controls_matrix(model, tau, e, g)
-    if ext:
-        X = np.vstack([soc_traj[k], controls_matrix(model, np.zeros(k.size), p // G, p % G + 1)[1:]])
-    else:
-        X = soc_traj[k][None, :]
+    X = model.encoder.x(soc_traj[k], p // G, p % G + 1)
     out = model.evaluate(X, U, v[:, k])
     keep = [i for i, name in enumerate(MARGIN_NAMES) if not name.startswith("soc_")]
     feas = (out["margins"][keep] >= -1e-9).all(axis=0)

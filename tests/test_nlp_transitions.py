@@ -7,9 +7,11 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from phev_ocp.methods.nlp_modes import mode_table
-from phev_ocp.methods.nlp_ocp import ENGINE_SPEED_ROW_SLACK_RADPS, FUEL_SCALE, MARGIN_SCALES, NLP_MARGINS, build_ocp
 from phev_ocp.methods.nlp_transitions import (engine_must_run, lift_x0_mode, live_modes, speed_rows_needed, transition_lift,
                                               transition_pairs, with_lifted_transitions)
+from phev_ocp.models.signature import TRANSIENT_SCALES
+from phev_ocp.ocp.horizon import (ENGINE_SPEED_ROW_SLACK_RADPS, FUEL_SCALE, MARGIN_SCALES, NLP_MARGINS, Terminal,
+                                  horizon_ocp)
 from phev_ocp.problem import load_problem, solve
 from phev_ocp.results import controls_matrix, rollout
 
@@ -56,10 +58,17 @@ def test_every_allowed_sequence_has_its_pairs_and_pairs_join_masked_modes(data):
 def _lifted(pr, kink_width=0.0, entropy_weight_g=0.0):
     m, inp = pr.model, pr.inputs
     n = inp.n_steps
-    table = mode_table(m, inp, pr.soc_initial, n)
-    b = build_ocp(m, n, "relaxed", lifted_transients=True, kink_width=kink_width)
-    lift = transition_lift(m, inp, table.valid, pr.x0(), b.layout, m.default_p())
+    table = mode_table(m, inp.v, pr.soc_initial)
+    b = horizon_ocp(m, n, "relaxed", lifted_transients=True, kink_width=kink_width)
+    lift = transition_lift(m, inp.v, table.valid, pr.x0(), b.layout, m.default_p())
     return m, inp, n, table, b, lift, with_lifted_transitions(b, lift, entropy_weight_g)
+
+
+def _params(b, pr, table, speed_rows=None):
+    n = pr.inputs.n_steps
+    return b.parameters(pr.x0(), pr.inputs.v, Terminal.exact(pr.soc_final),
+                        engine_max_torque_nm=table.engine_max_torque_nm,
+                        speed_rows=np.ones(n) if speed_rows is None else speed_rows)
 
 
 def test_lifted_nlp_equals_the_full_model_at_one_hot_points():
@@ -70,52 +79,54 @@ def test_lifted_nlp_equals_the_full_model_at_one_hot_points():
     x0 = pr.x0()
     from phev_ocp.methods.nlp_transitions import _standstill
     rng = np.random.default_rng(4)
-    modes = _random_sequence(table.valid, _standstill(inp, n), lift_x0_mode(m, x0), rng)
+    modes = _random_sequence(table.valid, _standstill(inp.v), lift_x0_mode(m, x0), rng)
     en, gear = modes // m.n_gears, modes % m.n_gears + 1
     tau = en * rng.uniform(50, 500, n)
     U = controls_matrix(m, tau, en, gear)
     sim = rollout(m, inp, x0, U)
     assert np.abs(sim["p_dyn_loss_w"]).max() > 0 and np.abs(sim["r_c"]).max() > 0  # transients occur
     lay = b.layout
-    w = lay.pack_w(np.append(sim["x"][0, 1:], sim["x_final"][0]), tau, np.zeros(n), en, U[2:],
+    gw = m.encoder.decode_u(U)["gear_weights"]
+    soc_end = np.append(sim["x"][0, 1:], sim["x_final"][0])
+    w = lay.w.pack(soc=soc_end, tau_eR_nm=tau, brake_w_nm=0.0, engine_on=en, gear_w=gw,
                    r_c=sim["r_c"].ravel(), tau_transient_nm=sim["tau_transient_nm"].ravel())
     z = lift.weights_of_sequence(en, gear, lift_x0_mode(m, x0))
     assert z.sum() == n  # every step's pair exists
     # the standstill rule keeps only gear-keeping pairs there because every gear costs the same
     # and nothing is transient: check that on the model at this cycle's standstill steps
-    still = np.flatnonzero(_standstill(inp, n))
+    still = np.flatnonzero(_standstill(inp.v))
     cols = np.repeat(still, m.n_gears)
     gears = np.tile(np.arange(1, m.n_gears + 1), still.size)
-    xs = np.zeros((m.nx, cols.size))
-    xs[0], xs[2 + (gears[::-1] - 1), np.arange(cols.size)] = 0.3, 1.0  # every previous gear too
+    xs = m.encoder.x(0.3, 0, gears[::-1])  # every previous gear too
     at_rest = m.evaluate(xs, controls_matrix(m, np.zeros(cols.size), np.zeros(cols.size), gears),
                          inp.v[:, cols])
     assert still.size > 10
     assert np.ptp(at_rest["p_batt_w"]) == 0 and np.abs(at_rest["tau_transient_nm"]).max() == 0
-    p = lay.pack_p(inp.v, x0, m.default_p(), engine_max_torque_nm=table.engine_max_torque_nm)
+    p = _params(b, pr, table)
     fg = ca.Function("fg", [bb.nlp["x"], bb.nlp["p"]], [bb.nlp["f"], bb.nlp["g"]])
     f, g = (np.asarray(a).ravel() for a in fg(np.concatenate([w, z]), p))
     assert f[0] * FUEL_SCALE == pytest.approx(sim["fuel_kg"].sum(), rel=1e-9)
-    assert np.abs(g[:b.n_g][0::b.n_g // n]).max() < 1e-8  # the model's SoC solves the dynamics
-    assert np.abs(g[b.n_g:]).max() < 1e-12  # marginals and transient definitions
+    ns = b.n_stage_rows
+    assert np.abs(g[:ns][0::b.m_per]).max() < 1e-8  # the model's SoC solves the dynamics
+    assert np.abs(g[ns:]).max() < 1e-12  # marginals and transient definitions
     # every margin row (the full-load row is convexified over gears) is the model's own NLP's
-    plain = build_ocp(m, n, "relaxed")
-    wp = plain.layout.pack_w(np.append(sim["x"][0, 1:], sim["x_final"][0]), tau, np.zeros(n), en, U[2:])
+    plain = horizon_ocp(m, n, "relaxed")
+    wp = plain.layout.w.pack(soc=soc_end, tau_eR_nm=tau, brake_w_nm=0.0, engine_on=en, gear_w=gw)
     gp = np.asarray(ca.Function("g", [plain.nlp["x"], plain.nlp["p"]], [plain.nlp["g"]])(
-        wp, plain.layout.pack_p(inp.v, x0, m.default_p()))).ravel()
+        wp, plain.parameters(x0, inp.v, Terminal.exact(pr.soc_final)))).ravel()
     speed = [1 + NLP_MARGINS.index(nm) for nm in ("engine_speed_min_radps", "engine_speed_max_radps")]
     # the lifted engine-speed rows carry the slack (1 - en): exact at en = 1, strictly positive
     # (inactive) at en = 0, where the model's row is 0
     expected = gp.reshape(n, -1).copy()
     assert (en == 0).any() and (en == 1).any()
     expected[np.ix_(en == 0, speed)] += ENGINE_SPEED_ROW_SLACK_RADPS / MARGIN_SCALES["engine_speed_min_radps"]
-    assert np.abs(g[:b.n_g] - expected.ravel()).max() < 1e-9
+    assert np.abs(g[:ns] - expected.ravel()).max() < 1e-9
     assert lift.live[en, gear - 1, np.arange(n)].all()
     # where the engine-speed rows are switched off they are the inactive constant 1 (scaled)
     need = speed_rows_needed(lift.live)
     assert 0 < need.sum() < n
-    p_off = lay.pack_p(inp.v, x0, m.default_p(), engine_max_torque_nm=table.engine_max_torque_nm, speed_rows=need)
-    g_off = np.asarray(fg(np.concatenate([w, z]), p_off)[1]).ravel()[:b.n_g].reshape(n, -1)
+    p_off = _params(b, pr, table, need)
+    g_off = np.asarray(fg(np.concatenate([w, z]), p_off)[1]).ravel()[:ns].reshape(n, -1)
     assert np.array_equal(g_off[~need][:, speed], np.ones(((~need).sum(), 2)))
     assert np.abs(g_off[need] - expected[need]).max() < 1e-9
     other = np.setdiff1d(np.arange(g_off.shape[1]), speed)
@@ -126,7 +137,8 @@ def test_lifted_nlp_equals_the_full_model_at_one_hot_points():
     assert float(f_ent) * FUEL_SCALE == pytest.approx(sim["fuel_kg"].sum(), rel=1e-12)
     # the same point with the transients dropped is a different (cheaper) problem: the
     # comparison above does see them
-    sim0 = rollout(m, inp, x0, U, p=np.where(np.arange(m.default_p().size) > 0, 0.0, m.default_p()))
+    names = [q[0] for q in m.signature.p]
+    sim0 = rollout(m, inp, x0, U, p=np.where(np.isin(names, TRANSIENT_SCALES), 0.0, m.default_p()))
     assert sim0["fuel_kg"].sum() != pytest.approx(sim["fuel_kg"].sum(), rel=1e-6)
 
 
@@ -139,7 +151,7 @@ def test_lifted_rows_are_linearly_independent():
 
     pr = _problem("ipopt_relaxed", 80, name="manhattan_ext_bwd")
     m, inp, n, table, b, lift, bb = _lifted(pr)
-    cols = b.layout.columns()
+    cols = {name: b.layout.w.index(name) for name in ("engine_on", "gear_w", "r_c", "tau_transient_nm")}
     live = lift.live
     must = engine_must_run(live)
     assert must.any() and not engine_must_run(np.zeros_like(live)).any()
@@ -148,7 +160,7 @@ def test_lifted_rows_are_linearly_independent():
     fixed[cols["gear_w"][~live.any(axis=0)]] = True
     lo, hi = lift.transient_bounds(n)
     fixed[cols["r_c"][lo["r_c"] == hi["r_c"]]] = True
-    fixed[cols["tau_transient"][lo["tau_transient_nm"] == hi["tau_transient_nm"]]] = True
+    fixed[cols["tau_transient_nm"][lo["tau_transient_nm"] == hi["tau_transient_nm"]]] = True
     gear_sum = sps.csr_matrix((np.ones(n * m.n_gears), (np.repeat(np.arange(n), m.n_gears), cols["gear_w"].T.ravel())),
                               shape=(n, lift.rows.shape[1]))
     rows = sps.vstack([lift.rows, gear_sum]).tocsc()[:, ~fixed].toarray()
@@ -165,7 +177,7 @@ def test_lifted_derivatives_equal_casadi_ad(kink_width, entropy_weight_g):
     rng = np.random.default_rng(5)
     nx = bb.nlp["x"].size1()
     w = rng.uniform(0.05, 0.9, nx)
-    p = b.layout.pack_p(inp.v, pr.x0(), m.default_p(), engine_max_torque_nm=table.engine_max_torque_nm)
+    p = _params(b, pr, table)
     lam_g = rng.normal(size=bb.lbg.size)
     x, pp = bb.nlp["x"], bb.nlp["p"]
     lag = 0.7 * bb.nlp["f"] + ca.dot(ca.SX(lam_g), bb.nlp["g"])
@@ -189,10 +201,10 @@ def test_lifted_relaxation_converges_below_dp_and_above_the_dropped_one():
     # DP's solution is feasible, so the pruning of pairs without a feasible point keeps its pairs
     pr = _problem("ipopt_relaxed", n)
     m, inp = pr.model, pr.inputs
-    table = mode_table(m, inp, pr.soc_initial, n)
-    lay = build_ocp(m, n, "relaxed", lifted_transients=True).layout
-    pruned = transition_lift(m, inp, table.valid, pr.x0(), lay, m.default_p(), table.engine_max_torque_nm)
-    full = transition_lift(m, inp, table.valid, pr.x0(), lay, m.default_p())
+    table = mode_table(m, inp.v, pr.soc_initial)
+    lay = horizon_ocp(m, n, "relaxed", lifted_transients=True).layout
+    pruned = transition_lift(m, inp.v, table.valid, pr.x0(), lay, m.default_p(), table.engine_max_torque_nm)
+    full = transition_lift(m, inp.v, table.valid, pr.x0(), lay, m.default_p())
     assert pruned.n_pairs < full.n_pairs
     z = pruned.weights_of_sequence(dp.trajectory["engine_on"], dp.trajectory["gear"], lift_x0_mode(m, pr.x0()))
     assert z.sum() == n

@@ -1,94 +1,134 @@
-"""Shared controller interface: state, preview and action types, option validation.
+"""The controller protocol, the preview it sees, and option validation.
 
 Every controller registered in :data:`phev_ocp.registry.CONTROLLERS` is a class built as
 ``cls(params=None, options=None, source="options")`` (build time: models, candidate grid,
-option checks) with one run-time method ``step(state, preview) -> Action``.  Controllers keep
-no hidden memory between steps: everything they need from the past (previous engine status and
-gear, time since the last shift) is in :class:`ControllerState`, which the closed loop
-(:func:`phev_ocp.simulate.simulate`) maintains from the true plant trajectory.
+option checks) that implements :class:`Controller`: ``reset(initial_state)`` before a run and
+``step(state, preview) -> Action`` once per step.  ``state`` is the plant's named state
+(:class:`~phev_ocp.plants.base.State`: ``soc``, ``engine_on_prev``, ``gear_prev``, and whatever
+more a plant has); ``preview`` the next ``horizon`` steps of external inputs.  What a controller
+needs from its own past (a GSD timer, an MPC warm start) it keeps itself, and ``reset`` clears it.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Any, Mapping
+from dataclasses import dataclass
+from typing import Any, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 
 from ..errors import InputError
+from ..plants.base import Action, State
+
+__all__ = ["Action", "Controller", "Preview", "Run", "Prepared", "State", "build_controller", "model_p_vector",
+           "validate_options"]
 
 
 @dataclass(frozen=True)
-class ControllerState:
-    """What the controller knows at the start of step ``k``.
+class Run:
+    """What a closed-loop run is asked for, before any controller exists
+    (:func:`phev_ocp.closed_loop.simulate_strategy` builds it from the command line's flags).
+
+    Attributes
+    ----------
+    params : VehicleParamSet
+        The vehicle (with its overrides).
+    model : Model
+        The plant's model.
+    inputs : ExternalInputs
+        The cycle's external inputs for ``model``.
+    initial : State
+        The plant's initial state.
+    cycle : str
+        The cycle's name or path, as asked.
+    param_overrides : mapping
+        The vehicle overrides (a controller that solves a problem of its own passes them on).
+    """
+
+    params: Any
+    model: Any
+    inputs: Any
+    initial: State
+    cycle: str
+    param_overrides: Mapping[str, Any]
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """A controller ready for a run, and what the run's plant is.  ``controller`` is None when
+    it could not be built (a controller that needs an offline solve whose solve failed);
+    ``failure`` is then the Result to report."""
+
+    controller: Any
+    model: Any
+    inputs: Any
+    initial: State
+    metadata: Mapping[str, Any]
+    failure: Any = None
+
+
+@dataclass(frozen=True)
+class Preview:
+    """The external inputs a controller sees at step ``k``.
 
     Attributes
     ----------
     k : int
         Step index (``0 .. N-1``).
     time_s : float
-        Time at the start of the step.
-    soc : float
-        True battery SoC (fraction).
-    engine_on_prev : int
-        Engine status applied in step ``k-1`` (0/1).
-    gear_prev : int
-        Gear (1-based) applied in step ``k-1``.
-    time_since_shift_s : float
-        Time since the last gear change (``inf`` before the first one); used by GSD (eq. 11).
+        Time at the start of step ``k``.
+    v : ndarray, shape (3, H)
+        ``(tau_w_nm, omega_w_radps, omega_w_prev_radps)`` (eq. 33) of steps ``k .. k+H-1``; past
+        the end of the cycle the last step is repeated.
     """
 
     k: int
     time_s: float
-    soc: float
-    engine_on_prev: int = 0
-    gear_prev: int = 1
-    time_since_shift_s: float = math.inf
-
-
-@dataclass(frozen=True)
-class Preview:
-    """External inputs the controller sees.
-
-    Attributes
-    ----------
-    v : ndarray, shape (3,)
-        ``(tau_w_nm, omega_w_radps, omega_w_prev_radps)`` of the current step (eq. 33).
-    window : ndarray, shape (3, H), optional
-        Future steps (for predictive controllers; the ECMS family does not use it).
-    """
-
     v: np.ndarray
-    window: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, inputs, k: int, horizon: int) -> "Preview":
+        """Steps ``k .. k+horizon-1`` of ``inputs`` (``ExternalInputs.window``)."""
+        return cls(k=k, time_s=float(inputs.time_s[k]), v=inputs.window(k, horizon))
+
+    @property
+    def current(self) -> np.ndarray:
+        """``v_k``, shape (3,)."""
+        return self.v[:, 0]
 
 
-@dataclass(frozen=True)
-class Action:
-    """The decided controls of one step and why.
+@runtime_checkable
+class Controller(Protocol):
+    """What :func:`phev_ocp.closed_loop.simulate` runs.
 
     Attributes
     ----------
-    tau_eR_nm : float
-        Engine torque reference.
-    engine_on : int
-        Engine status (0/1).
-    gear : int
-        1-based gear.
-    cost : float
-        Value of the minimised cost (eq. 8/10 in kg/s, eq. 9 in W).
-    mode : str
-        ``"ecms"`` (engine on), ``"electric"`` (engine off, eq. 9) or ``"fallback"`` (no
-        feasible candidate: least-violating one).
-    info : dict
-        Diagnostics (engine power demand, weighting ``w``, number of feasible candidates).
+    name : str
+        The registered name.
+    horizon : int
+        ``H``, the steps of preview the controller asks for (1: the current step only).
+    dt_s : float
+        The control interval; the plant must advance by the same.
+    tracks_soc_reference : bool
+        Whether the controller follows an option ``soc_reference`` (eq. 41's correction varies it).
     """
 
-    tau_eR_nm: float
-    engine_on: int
-    gear: int
-    cost: float = 0.0
-    mode: str = "ecms"
-    info: Mapping[str, Any] = field(default_factory=dict)
+    name: str
+    horizon: int
+    dt_s: float
+    tracks_soc_reference: bool
+
+    @classmethod
+    def prepare(cls, run: Run, options: Mapping[str, Any], source: str = "options") -> Prepared:
+        """Build the controller for ``run`` (and whatever it needs first, e.g. an offline solve)."""
+        ...
+
+    def reset(self, initial_state: State) -> None:
+        """Forget every earlier run; the next :meth:`step` is step 0 from ``initial_state``."""
+        ...
+
+    def step(self, state: State, preview: Preview) -> Action:
+        """Decide the controls of step ``preview.k`` from the plant's ``state``."""
+        ...
 
 
 # ------------------------------------------------------------------------------------------

@@ -38,15 +38,14 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..errors import InputError
-from ..models.signature import MARGIN_NAMES
+from ..plants.base import Packer
 from ..registry import CONTROLLERS
-from .base import Action, ControllerState, Preview, model_p_vector, validate_options
+from .base import Action, Preview, State, model_p_vector, validate_options
 from .candidates import candidate_grid
 from .rule_based import (RuleBasedParams, battery_power_demand, engine_power_demand, engine_request,
                          propulsion_demand, soc_error)
 
 _MODELS: dict = {}
-_I_SPEED = MARGIN_NAMES.index("mg_speed_max_radps")
 
 
 def _pos(v) -> bool:
@@ -111,7 +110,10 @@ def apply_discount(cost: np.ndarray, r_f: np.ndarray, mode: str = "sign-aware") 
 
 
 class EcmsController:
-    """RB+ECMS on a backward model (see module docstring).
+    """RB+ECMS on a backward model (see module docstring); a :class:`~.base.Controller`.
+
+    The controller's own state is the time of the last gear shift it applied
+    (:attr:`last_shift_s`, for GSD's eq. 11); :meth:`reset` clears it.
 
     Parameters
     ----------
@@ -129,6 +131,21 @@ class EcmsController:
     name = "rb-ecms"
     model_kind = "bwd"
     gsd = False
+    horizon = 1
+    #: the RB layer tracks ``soc_reference``: eq. 41's correction varies it
+    tracks_soc_reference = True
+
+    @classmethod
+    def prepare(cls, run, options: Mapping[str, Any], source: str = "options"):
+        """Build the controller for ``run`` (:class:`~.base.Run`); returns a :class:`~.base.Prepared`.
+
+        The controller's internal model is the plant's own when it is of the controller's kind
+        and has its default run-time parameters."""
+        from .base import Prepared
+
+        shared = run.model if run.model.name == cls.model_kind and not options.get("model_p") else None
+        ctrl = cls(params=run.params, options=options, source=source, model=shared)
+        return Prepared(ctrl, run.model, run.inputs, run.initial, {})
 
     def __init__(self, params=None, options: Mapping[str, Any] | None = None, source: str = "options",
                  model=None):
@@ -148,21 +165,31 @@ class EcmsController:
         self.p = model_p_vector(self.model, o["model_p"], source, f"{self.name}.model_p")
         self.grid = candidate_grid(self.model, o["torque_levels_per_side"])
         self.n = self.model.n_gears
-        self.td = self.model.dt_s
         self._gear = self.grid.gear
+        self._pack = Packer(self.model.encoder)
+        self.reset(None)
+
+    @property
+    def dt_s(self) -> float:
+        return self.model.dt_s
+
+    def reset(self, initial_state: State | None) -> None:
+        """Start a run: no shift applied yet (the time since the last shift is infinite); the
+        initial state's gear counts as held for ever."""
+        self.last_shift_s = -math.inf
+
+    def time_since_shift(self, preview: Preview) -> float:
+        """``t_sh`` of eq. 11: from the start of the step in which the last shift was applied."""
+        return preview.time_s - self.last_shift_s
 
     # ---- pieces -------------------------------------------------------------------------
     def weight(self, e_soc: float) -> float:
         """SoC-error weighting ``w(e) = exp(-(e/e_w)^2)`` of the torque window."""
         return math.exp(-(e_soc / self.w_width) ** 2)
 
-    def state_vector(self, state: ControllerState) -> np.ndarray:
-        if not self.model.extended:
-            return np.array([state.soc])
-        x = np.zeros(self.model.nx)
-        x[0], x[1] = state.soc, float(state.engine_on_prev)
-        x[2 + int(state.gear_prev) - 1] = 1.0
-        return x
+    def state_vector(self, state: State) -> np.ndarray:
+        """The controller model's ``x`` of the plant's state (BWD keeps only the SoC)."""
+        return self._pack.x(state)
 
     def equivalent_fuel(self, cand: dict) -> np.ndarray:
         """Eq. 8 for every candidate column [kg/s]."""
@@ -173,56 +200,62 @@ class EcmsController:
         eta_c = np.where(safe & (p_b <= 0), chem / np.where(safe, p_b, 1.0), 1.0)
         m_batt = np.where(p_b > 0, self.a_ek_kg_per_j * p_b / np.where(eta_d > 0, eta_d, 1.0),
                           self.a_ek_kg_per_j * eta_c * p_b)
-        return cand["fuel_kg"] / self.td + m_batt
+        return cand["fuel_kg"] / self.dt_s + m_batt
 
     def electric_cost(self, cand: dict) -> np.ndarray:
         """Eq. 9, ``P_batt + I^2 R`` [W]."""
         return cand["p_batt_w"] + cand["p_batt_loss_w"]
 
-    def discount(self, state: ControllerState) -> np.ndarray:
+    def discount(self, state: State, time_since_shift_s: float) -> np.ndarray:
         """Per-column ``r_f`` (ones without GSD)."""
         if not self.gsd:
             return np.ones(self._gear.size)
         same = self._gear == int(state.gear_prev)
-        rf = gsd_discount(state.time_since_shift_s, True, self.options["t_th_s"], self.options["r0"])
+        rf = gsd_discount(time_since_shift_s, True, self.options["t_th_s"], self.options["r0"])
         return np.where(same, rf, 1.0)
 
-    def evaluate(self, state: ControllerState, preview: Preview) -> dict:
+    def evaluate(self, state: State, preview: Preview) -> dict:
         """All candidates of this step in one call, with RB quantities, feasibility and costs."""
         e = soc_error(self.options["soc_reference"], state.soc)
         pbs = battery_power_demand(self.rb, e, self.options["soc_error_limit"])
         w = self.weight(e)
-        cand = self.grid(self.state_vector(state), np.asarray(preview.v, dtype=float), self.p, pbs, w,
-                         self.rb.p_off_w)
+        cand = self.grid(self.state_vector(state), preview.current, self.p, pbs, w, self.rb.p_off_w)
         tol = self.options["feasibility_tol"]
         cand["feasible"] = np.all(cand["margins"] >= -tol, axis=0)
         cand["gear"] = self._gear
         cand["engine_on"] = self.grid.engine_on
         cand["e_soc"], cand["p_batt_star_w"], cand["w"] = e, pbs, w
-        n = self.n
-        usable = cand["margins"][_I_SPEED, :n] >= 0
+        off, on = self.grid.engine_off, self.grid.engine_on_columns
+        usable = self.grid.engine_off_speed_ok(cand["margins"])
         cand["p_d_rb_w"] = propulsion_demand(cand["p_d_w"], usable, state.gear_prev)
         cand["p_e_star_w"] = engine_power_demand(cand["p_d_rb_w"], pbs)
-        rf = self.discount(state)
+        rf = self.discount(state, self.time_since_shift(preview))
         mode = self.options.get("gsd_negative_cost", "sign-aware")
         cost = np.empty(self._gear.size)
-        cost[:n] = apply_discount(self.electric_cost(cand)[:n], rf[:n], mode)
-        cost[n:] = apply_discount(self.equivalent_fuel(cand)[n:], rf[n:], mode)
+        cost[off] = apply_discount(self.electric_cost(cand)[off], rf[off], mode)
+        cost[on] = apply_discount(self.equivalent_fuel(cand)[on], rf[on], mode)
         cand["cost"] = cost
         return cand
 
-    def step(self, state: ControllerState, preview: Preview) -> Action:
-        """Decide ``(tau_eR, engine_on, gear)`` for step ``state.k``."""
+    def step(self, state: State, preview: Preview) -> Action:
+        """Decide ``(tau_eR, engine_on, gear)`` for step ``preview.k``."""
         c = self.evaluate(state, preview)
-        n = self.n
+        off, on = self.grid.engine_off, self.grid.engine_on_columns
         feas = c["feasible"]
-        electric_ok = bool(feas[:n].any())
+        electric_ok = bool(feas[off].any())
         en = engine_request(self.rb, c["p_e_star_w"], state.engine_on_prev, electric_ok)
-        if en and not feas[n:].any() and electric_ok:
+        if en and not feas[on].any() and electric_ok:
             en = 0  # the engine cannot run at this speed in any gear (below idle)
-        cols = np.arange(n, c["cost"].size) if en else np.arange(n)
-        return self._pick(c, cols, en, info={"p_e_star_w": c["p_e_star_w"], "w": c["w"],
-                                             "p_batt_star_w": c["p_batt_star_w"]})
+        cols = np.arange(c["cost"].size)[on if en else off]
+        a = self._pick(c, cols, en, info={"p_e_star_w": c["p_e_star_w"], "w": c["w"],
+                                          "p_batt_star_w": c["p_batt_star_w"]})
+        return self._applied(a, state, preview)
+
+    def _applied(self, action: Action, state: State, preview: Preview) -> Action:
+        """Keep the time of a shift ``action`` makes (the GSD timer), and return it."""
+        if action.gear != state.gear_prev:
+            self.last_shift_s = preview.time_s
+        return action
 
     def _pick(self, c: dict, cols: np.ndarray, en: int, info: dict) -> Action:
         feas = c["feasible"][cols]
@@ -285,6 +318,33 @@ class EcmsDpLambda(EcmsController):
     """
 
     name = "ecms-dp-lambda"
+    tracks_soc_reference = False  # lambda comes from DP; there is no SoC_R to vary
+
+    @classmethod
+    def prepare(cls, run, options: Mapping[str, Any], source: str = "options"):
+        """Run DP on the run's cycle (preset ``dp_solver``, charge-sustaining from the initial
+        SoC) and build the controller from its path; a failed DP is reported as ``failure``."""
+        from ..problem import build_problem
+        from ..progress import note
+        from ..results import Result
+        from .base import Prepared
+
+        opts = dict(options)
+        dp_solver = opts.pop("dp_solver", DP_LAMBDA_SPEC["dp_solver"][0])
+        s0 = run.initial
+        prob = build_problem({"cycle": run.cycle, "model": run.model.name, "soc_initial": s0.soc,
+                              "soc_final": s0.soc, "solver": dp_solver, "engine_on_initial": s0.engine_on_prev,
+                              "gear_initial": s0.gear_prev, "param_overrides": dict(run.param_overrides),
+                              "time_step_s": run.model.dt_s}, f"--strategy {cls.name}")
+        note(f"{cls.name}: running DP for lambda(t) ...")
+        ctrl, dp_res = cls.from_problem(prob, opts, source)
+        meta = {"dp_fuel_l": dp_res.summary.get("fuel_l"), "dp_status": dp_res.status}
+        if ctrl is None:
+            failure = Result(status="failed", method=cls.name, model=run.model.name, cycle=prob.inputs.cycle_name,
+                             message=f"{cls.name} needs a DP path; DP returned {dp_res.status}: {dp_res.message}",
+                             metadata=meta)
+            return Prepared(None, prob.model, prob.inputs, run.initial, meta, failure)
+        return Prepared(ctrl, prob.model, prob.inputs, prob.model.encoder.state_of(prob.x0()), meta)
 
     def __init__(self, params=None, options=None, source: str = "options", model=None):
         from ..params import load_params
@@ -300,8 +360,9 @@ class EcmsDpLambda(EcmsController):
         self.p = model_p_vector(self.model, o["model_p"], source, f"{self.name}.model_p")
         self.grid = candidate_grid(self.model, o["torque_levels_per_side"])
         self.n = self.model.n_gears
-        self.td = self.model.dt_s
         self._gear = self.grid.gear
+        self._pack = Packer(self.model.encoder)
+        self.reset(None)
         lam = o["lambda_kg"]
         self.lambda_kg = None if lam is None else np.asarray(lam, dtype=float)
         self.value_function = None
@@ -313,16 +374,16 @@ class EcmsDpLambda(EcmsController):
         self._dp_en = np.rint(np.asarray(dp_result.trajectory["engine_on"], dtype=float)).astype(int)
         self._dp_gear = np.asarray(dp_result.trajectory["gear"], dtype=int)
 
-    def lambda_for(self, state: ControllerState) -> float:
+    def lambda_for(self, k: int, soc: float) -> float:
         """``lambda_k``: along the DP path, or (``lambda_at: state``) ``dV_{k+1}/dSoC`` at the true
-        SoC with the DP path's discrete state; falls back to the path value where that is NaN."""
+        ``soc`` with the DP path's discrete state; falls back to the path value where that is NaN."""
         if self.lambda_kg is None:
             raise InputError(self.name, "lambda_kg", None, "a lambda sequence (use from_problem)")
-        k = min(int(state.k), self.lambda_kg.size - 1)
+        k = min(int(k), self.lambda_kg.size - 1)
         lam = self.lambda_kg[k]
         if self.options["lambda_at"] == "state" and self.value_function is not None:
             j = min(k, self._dp_en.size - 1)
-            v = float(self.value_function.dV_dsoc(k + 1, state.soc, int(self._dp_en[j]), int(self._dp_gear[j])))
+            v = float(self.value_function.dV_dsoc(k + 1, soc, int(self._dp_en[j]), int(self._dp_gear[j])))
             if math.isfinite(v):
                 lam = v
         return float(lam)
@@ -351,19 +412,19 @@ class EcmsDpLambda(EcmsController):
         ctrl.attach_value_function(vf, res)
         return ctrl, res
 
-    def evaluate(self, state: ControllerState, preview: Preview) -> dict:
-        cand = self.grid(self.state_vector(state), np.asarray(preview.v, dtype=float), self.p, 0.0, 1.0, 0.0)
+    def evaluate(self, state: State, preview: Preview) -> dict:
+        cand = self.grid(self.state_vector(state), preview.current, self.p, 0.0, 1.0, 0.0)
         cand["feasible"] = np.all(cand["margins"] >= -self.options["feasibility_tol"], axis=0)
         cand["gear"] = self._gear
         cand["engine_on"] = self.grid.engine_on
-        cand["lambda_kg"] = self.lambda_for(state)
+        cand["lambda_kg"] = self.lambda_for(preview.k, state.soc)
         cand["cost"] = cand["fuel_kg"] + cand["lambda_kg"] * (cand["soc_next"] - state.soc)
         return cand
 
-    def step(self, state: ControllerState, preview: Preview) -> Action:
+    def step(self, state: State, preview: Preview) -> Action:
         c = self.evaluate(state, preview)
         cols = np.arange(c["cost"].size)
-        return self._pick(c, cols, 1, info={"lambda_kg": c["lambda_kg"]})
+        return self._applied(self._pick(c, cols, 1, info={"lambda_kg": c["lambda_kg"]}), state, preview)
 
 
 def dp_lambda_along_path(result, value_function, model) -> np.ndarray:

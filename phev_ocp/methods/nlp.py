@@ -1,4 +1,5 @@
-"""Relaxed NLP (IPOPT), rounded NLP and MINLP (Bonmin) of the full-cycle OCP.
+"""Relaxed NLP (IPOPT), rounded NLP and MINLP (Bonmin) of the full-cycle OCP: the horizon OCP
+of :mod:`phev_ocp.ocp.horizon` with ``H = N`` and an exact terminal SoC.
 
 Registered methods
 ------------------
@@ -9,10 +10,9 @@ Registered methods
     optimum, so it is a bound in practice, not in proof.
 ``nlp-rounded``
     The relaxed solve, then integer recovery, then the NLP in tau_eR alone with the integers
-    fixed; re-simulated through the model.  Recovery (``gear_rounding``): ``costate`` (default)
-    picks the mode sequence minimising the relaxation's costate-priced Hamiltonian with the
-    model's exact transition costs (:mod:`.nlp_sequence`); ``ratio`` / ``sur`` round the relaxed
-    weights with a minimum dwell time and the per-step mode mask (:mod:`.nlp_rounding`).
+    fixed; re-simulated through the model.  Recovery: the mode sequence minimising the
+    relaxation's costate-priced Hamiltonian with the model's exact transition costs
+    (:mod:`.nlp_sequence`).
 ``minlp``
     Bonmin on the relaxed formulation with gears and engine status declared discrete.
 
@@ -21,24 +21,24 @@ Options (preset keys)
 ``ipopt``: mapping passed to IPOPT unchanged (e.g. ``max_iter``, ``tol``, ``linear_solver``,
 ``hessian_approximation``); ``bonmin``: same for Bonmin (``minlp``); ``warm_start``: ``ecms``
 (default) | ``dp``; ``dp_preset``: DP preset for ``warm_start: dp``; ``perspective``: use the
-engine-on evaluation for fuel and engine limits (default true, see docs/nlp.md);
-``tau_regularization``; ``min_dwell_steps`` and ``engine_min_dwell_steps`` (``nlp-rounded``);
-``max_steps`` (``minlp``: refuse longer horizons with status failed);
+model's engine-on outputs for fuel and engine limits (default true, see docs/nlp.md);
+``tau_regularization``; ``max_rounding_attempts`` (``nlp-rounded``, 1 or 2: the recovered
+sequence ending just above SoC_f, then the one just below); ``max_steps`` (``minlp``: refuse
+longer horizons with status failed);
 ``relaxed_transients`` (EXT-BWD): how the relaxation treats the transient terms, ``dropped``
 (default: the model parameters ``rc_scale = dyn_loss_scale = engine_inertia_scale = 0``, a weaker
-bound, docs/nlp.md "What the dropped relaxation bounds"), ``lifted`` (lifted mode transitions,
-exact at integer points, :mod:`.nlp_transitions`; 2-4 times slower per full cycle) or ``model`` (the model's products of
-fractional indicators; IPOPT does not converge on full cycles); the integer recovery, the rounded
-re-solve and the re-simulation always use the full model;
+bound, docs/nlp.md) or ``lifted`` (lifted mode transitions, exact at integer points,
+:mod:`.nlp_transitions`; 2-4 times slower per full cycle); the integer recovery, the rounded
+re-solve, Bonmin and the re-simulation always use the full model;
 ``lift_entropy_g`` (``lifted`` only, grams, default 1e-3): weight of the pair weights' entropy
 term, 0 at every one-hot point (:func:`.nlp_transitions.pair_entropy_function`);
 ``lift_kink_width`` (``lifted`` only, default 0.02): the lifted relaxation evaluates the model with
 the corners of its tables rounded over this fraction of each table step (``Components.kink_width``;
-0 for the model's own corners); every other NLP uses the model's own;
-``max_rounding_attempts`` (``nlp-rounded``, 1..4).
+0 for the model's own corners); every other NLP uses the model's own.
 """
 from __future__ import annotations
 
+import hashlib
 import re
 import time
 from typing import Any, Mapping
@@ -47,20 +47,17 @@ import numpy as np
 
 from ..errors import InputError
 from ..models.signature import TRANSIENT_SCALES
-from ..progress import native_output_to_stderr
+from ..ocp.horizon import Terminal, horizon_ocp
 from ..registry import SOLVERS
 from ..results import Result, controls_matrix, result_from_controls, rollout
 from .nlp_modes import ecms_warm_start, mode_table
-from .nlp_ocp import FUEL_SCALE, SOC_EQ_SCALE, build_ocp
 from .nlp_sequence import soc_targeting_lambda
-from .nlp_rounding import round_modes
 from .nlp_transitions import (engine_must_run, lift_x0_mode, pair_entropy_floor_g, pair_entropy_g,
                               speed_rows_needed, transition_lift, with_lifted_transitions)
 
-RELAXED_TRANSIENTS = ("lifted", "dropped", "model")
+RELAXED_TRANSIENTS = ("dropped", "lifted")
 DEFAULT_IPOPT = {"print_level": 0, "sb": "yes", "max_iter": 3000, "tol": 1e-6, "mu_strategy": "monotone"}
 TAU_BACKOFF_NM = 1e-3
-TAU_UB_NM = 950.0  # the fuel map's torque range; the full-load margin is the real limit
 
 _COMMON = {
     "ipopt": (dict, "a mapping of IPOPT options"),
@@ -68,22 +65,19 @@ _COMMON = {
     "dp_preset": (str, "a DP preset name"),
     "perspective": (bool, "true or false"),
     "tau_regularization": (float, "a number >= 0"),
-    "relaxed_transients": (str, "lifted, dropped or model"),
+    "relaxed_transients": (str, "dropped or lifted"),
     "lift_entropy_g": (float, "a number >= 0 (grams)"),
     "lift_kink_width": (float, "a number >= 0 (0: the model's own table corners)"),
 }
 _EXTRA = {
     "nlp-relaxed": {},
-    "nlp-rounded": {"min_dwell_steps": (int, "a whole number >= 1"),
-                    "engine_min_dwell_steps": (int, "a whole number >= 1"),
-                    "gear_rounding": (str, "costate, ratio or sur"),
-                    "max_rounding_attempts": (int, "a whole number 1..4")},
+    "nlp-rounded": {"max_rounding_attempts": (int, "1 or 2")},
     "minlp": {"bonmin": (dict, "a mapping of Bonmin options"),
               "max_steps": (int, "a whole number >= 1")},
 }
 _DEFAULTS = {"ipopt": {}, "warm_start": "ecms", "dp_preset": "dp_fast", "perspective": True,
-             "tau_regularization": 0.0, "relaxed_transients": "dropped", "lift_entropy_g": 1e-3, "lift_kink_width": 0.02, "min_dwell_steps": 3, "engine_min_dwell_steps": 3, "gear_rounding": "costate",
-             "max_rounding_attempts": 4, "bonmin": {}, "max_steps": 60}
+             "tau_regularization": 0.0, "relaxed_transients": "dropped", "lift_entropy_g": 1e-3,
+             "lift_kink_width": 0.02, "max_rounding_attempts": 2, "bonmin": {}, "max_steps": 60}
 
 
 def _validate(method: str, options: Mapping[str, Any], source: str) -> dict:
@@ -107,9 +101,7 @@ def _validate(method: str, options: Mapping[str, Any], source: str) -> dict:
             raise InputError(source, k, val, what)
         if typ in (int, float) and val < (1 if typ is int else 0):
             raise InputError(source, k, val, what)
-        if k == "gear_rounding" and val not in ("costate", "ratio", "sur"):
-            raise InputError(source, k, val, what)
-        if k == "max_rounding_attempts" and val > 4:
+        if k == "max_rounding_attempts" and val > 2:
             raise InputError(source, k, val, what)
         if k == "relaxed_transients" and val not in RELAXED_TRANSIENTS:
             raise InputError(source, k, val, what)
@@ -171,26 +163,6 @@ def _valid_settings(explanation: str) -> str:
     return ranges[0] if ranges else ""
 
 
-def soc_window(model, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds of the NLP's SoC variables: the battery's SoC window (the model's soc_min / soc_max
-    margins, which the NLP enforces as variable bounds)."""
-    b = model.params.battery
-    return np.full(n, b.soc_min_fraction), np.full(n, b.soc_max_fraction)
-
-
-def costate_kg_per_soc(lam_g: np.ndarray, built) -> np.ndarray:
-    """The price of charge per step [kg of fuel per unit SoC] from IPOPT's multipliers.
-
-    Row 0 of every step's block is the defect ``(soc_next - soc) / SOC_EQ_SCALE`` and the
-    objective is in grams, so raising SoC at the end of step k by dSoC costs
-    ``-lam_g * FUEL_SCALE / SOC_EQ_SCALE * dSoC`` kg (IPOPT's Lagrangian is f + lam_g' g).
-    ``tests/test_nlp.py`` checks the sign and size against a finite difference of the optimum.
-    """
-    # rows past n_g are the lifted-transition rows (:mod:`.nlp_transitions`)
-    lam = np.asarray(lam_g, dtype=float).ravel()[:built.n_g][0::built.n_g // built.layout.n]
-    return -lam * FUEL_SCALE / SOC_EQ_SCALE
-
-
 def _scalars(info: Mapping[str, Any]) -> dict:
     """The scalar entries of an info dict (arrays stay out of Result metadata)."""
     return {k: v for k, v in info.items() if isinstance(v, (bool, int, float, str)) or v is None}
@@ -199,10 +171,23 @@ def _scalars(info: Mapping[str, Any]) -> dict:
 _DP_CACHE: dict = {}
 
 
+def _dp_key(problem, preset: str) -> tuple:
+    """What a DP solution depends on: the model (kind, step length, every parameter, the
+    parameter file and its overrides), the external inputs, the boundary conditions, the preset."""
+    m = problem.model
+    raw = problem.raw or {}
+    overrides = raw.get("param_overrides") or {}
+    return (m.name, float(m.dt_s), m.params.source, tuple(sorted((k, repr(v)) for k, v in m.params.flat().items())),
+            str(raw.get("params")), tuple(sorted((str(k), repr(v)) for k, v in overrides.items())),
+            problem.cycle.name, hashlib.sha1(np.ascontiguousarray(problem.inputs.v).tobytes()).hexdigest(),
+            tuple(np.asarray(problem.x0(), float).tolist()), float(problem.soc_final), preset)
+
+
 def dp_reference(problem, preset: str = "dp_fast") -> Result:
-    """DP solution of ``problem`` with the named DP preset, cached per (cycle, model, horizon,
-    SoC targets, initial modes, preset) so that a study comparing with DP and an NLP warm-started
-    from DP run the DP once.
+    """DP solution of ``problem`` with the named DP preset, cached per problem and preset (the
+    parameter set, its overrides and the time step included, :func:`_dp_key`), so that a study
+    comparing with DP and an NLP warm-started from DP run the DP once, and a parameter sweep in
+    one process never gets another problem's DP.
 
     Parameters
     ----------
@@ -220,11 +205,18 @@ def dp_reference(problem, preset: str = "dp_fast") -> Result:
 
     from ..problem import load_solver_preset, solve
 
-    key = (problem.cycle.name, problem.model.name, problem.inputs.n_steps, problem.soc_initial,
-           problem.soc_final, problem.engine_on_initial, problem.gear_initial, preset)
+    key = _dp_key(problem, preset)
     if key not in _DP_CACHE:
         _DP_CACHE[key] = solve(replace(problem, solver=load_solver_preset(preset)))
     return _DP_CACHE[key]
+
+
+def _brake_guess(model, v, sim, brake_max):
+    """A wheel-brake start: a little more than the brake power the model blends in, over the
+    wheel speed (strictly on the smooth side of eq. 13), within its bound."""
+    om = np.maximum(v[model.signature.index("v", "omega_w_radps")], 1e-3)
+    bp = sim["brake_power_w"].ravel()
+    return np.minimum(brake_max, np.where(bp > 0, 1.2 * bp / om + 20.0, 0.0))
 
 
 class _NLPBase:
@@ -246,14 +238,11 @@ class _NLPBase:
         return {"ipopt": ip, "print_time": False}
 
     def _setup(self, problem):
-        m, inp = problem.model, problem.inputs
-        n = inp.n_steps
-        x0 = problem.x0()
         t0 = time.perf_counter()
-        table = mode_table(m, inp, problem.soc_initial, n)
+        table = mode_table(problem.model, problem.inputs.v, problem.soc_initial)
         U0, info = self._warm_controls(problem, table)
         info["warm_start_s"] = time.perf_counter() - t0
-        return m, inp, n, x0, table, U0, info
+        return table, U0, info
 
     def _warm_controls(self, problem, table):
         m, inp = problem.model, problem.inputs
@@ -270,61 +259,48 @@ class _NLPBase:
         info["warm_start"] = "ecms"
         return U, info
 
-    @staticmethod
-    def _brake_guess(inp, sim, n):
-        bub = np.maximum(0.0, -inp.v[0, :n])
-        om = np.maximum(inp.v[1, :n], 1e-3)
-        bp = sim["brake_power_w"].ravel()
-        # a little more wheel braking than the M/G-side brake power: strictly on the smooth side
-        return bub, np.minimum(bub, np.where(bp > 0, 1.2 * bp / om + 20.0, 0.0))
-
     def _solve_relaxed(self, problem, kind="relaxed", plugin="ipopt", plugin_opts=None):
-        m, inp, n, x0, table, U0, info = self._setup(problem)
+        m, inp = problem.model, problem.inputs
+        n, x0, v = inp.n_steps, problem.x0(), inp.v
+        table, U0, info = self._setup(problem)
         # BWD has no transient terms; Bonmin's integers must be optimal for the model's own terms
         treatment = (self.options["relaxed_transients"] if kind == "relaxed" else "model") if m.extended else None
         lifted = treatment == "lifted"
         drop_transients = treatment == "dropped"
-        # the lifted relaxation stalls on the corners of the model's tables (docs/nlp.md, "Fifth
-        # pass"): it evaluates the model with rounded corners; the other relaxations converge on
-        # the model's own and take more iterations with rounded ones
+        # the lifted relaxation stalls on the corners of the model's tables (docs/nlp.md): it
+        # evaluates the model with rounded corners; the others converge on the model's own
         kink_width = self.options["lift_kink_width"] if lifted else 0.0
-        built = build_ocp(m, n, kind, perspective=self.options["perspective"],
+        ocp = horizon_ocp(m, n, kind, perspective=self.options["perspective"],
                           tau_regularization=self.options["tau_regularization"], lifted_transients=lifted,
                           kink_width=kink_width)
         pm = np.asarray(m.default_p(), dtype=float).ravel().copy()
         sim = rollout(m, inp, x0, U0)
-        bub, b0 = self._brake_guess(inp, sim, n)
-        soc_traj = np.append(sim["x"][0, 1:], sim["x_final"][0])
-        lay = built.layout
-        lo, hi = soc_window(m, n)
-        transient0, transient_lo, transient_hi = {}, {}, {}
+        u0 = m.encoder.decode_u(U0)
+        brake_max = table.screen.outputs["brake_w_margin_nm"][0, 0]
+        warm = {"soc": np.append(sim["x"][0, 1:], sim["x_final"][0]), "tau_eR_nm": u0["tau_eR_nm"],
+                "brake_w_nm": _brake_guess(m, v, sim, brake_max), "engine_on": u0["engine_on"],
+                "gear_w": u0["gear_weights"]}
+        mask, limits, extra = table.valid, {}, {}
         if lifted:
             t_lift = time.perf_counter()
-            lift = transition_lift(m, inp, table.valid, x0, lay, pm, table.engine_max_torque_nm)
-            built = with_lifted_transitions(built, lift, self.options["lift_entropy_g"])
-            z0 = lift.weights_of_sequence(U0[1], np.argmax(U0[2:], axis=0) + 1, lift_x0_mode(m, x0))
-            transient0 = {"r_c": sim["r_c"].ravel(), "tau_transient_nm": sim["tau_transient_nm"].ravel()}
-            transient_lo, transient_hi = lift.transient_bounds(n)
+            lift = transition_lift(m, v, table.valid, x0, ocp.layout, pm, table.engine_max_torque_nm)
+            ocp = with_lifted_transitions(ocp, lift, self.options["lift_entropy_g"])
+            warm.update(r_c=sim["r_c"].ravel(), tau_transient_nm=sim["tau_transient_nm"].ravel())
+            lo, hi = lift.transient_bounds(n)
+            # the lifted NLP's mask: the modes its pairs join (a mode without a pair has weight 0);
+            # where every usable mode has the engine on, en = 1 is a bound, not a row
+            # (:func:`.nlp_transitions.transition_lift`)
+            mask = lift.live
+            limits = {name: (lo[name], hi[name]) for name in ("r_c", "tau_transient_nm")}
+            limits["engine_on"] = (engine_must_run(lift.live).astype(float), lift.live[1].any(axis=0).astype(float))
+            extra = {"extra_p": {"engine_max_torque_nm": table.engine_max_torque_nm,
+                                 "speed_rows": speed_rows_needed(lift.live)},
+                     "appended": (lift.weights_of_sequence(u0["engine_on"], u0["gear"], lift_x0_mode(m, x0)),
+                                  0.0, np.inf)}
             info.update(lifted_pairs=lift.n_pairs, lifted_rows=int(lift.rows.shape[0]),
                         lift_entropy_g=self.options["lift_entropy_g"],
                         lift_entropy_floor_g=pair_entropy_floor_g(lift, self.options["lift_entropy_g"]),
                         lift_s=time.perf_counter() - t_lift)
-        w0 = lay.pack_w(soc_traj, U0[0], b0, U0[1], U0[2:], **transient0)
-        lbx = lay.pack_w(lo, np.zeros(n), np.zeros(n), np.zeros(n), np.zeros((m.n_gears, n)), **transient_lo)
-        # the lifted NLP's mask: the modes its pairs join (a mode without a pair has weight 0)
-        engine_ub, gear_ub = ((lift.live[1].any(axis=0), lift.live.any(axis=0)) if lifted
-                              else (table.engine_mask, table.gear_mask))
-        ubx = lay.pack_w(hi, np.full(n, TAU_UB_NM), bub, engine_ub.astype(float), gear_ub.astype(float),
-                         **transient_hi)
-        lbx[n - 1] = ubx[n - 1] = problem.soc_final
-        if lifted:
-            # where every usable mode has the engine on, en = 1 is a bound, not a row
-            # (:func:`.nlp_transitions.transition_lift`)
-            lbx[lay.columns()["engine_on"][engine_must_run(lift.live)]] = 1.0
-            w0, lbx, ubx = (np.concatenate([w0, z0]), np.concatenate([lbx, np.zeros(lift.n_pairs)]),
-                            np.concatenate([ubx, np.full(lift.n_pairs, np.inf)]))
-        opts = plugin_opts if plugin_opts is not None else self._ipopt_opts()
-        solver, t_create = built.solver(plugin, opts)
         if drop_transients:
             # EXT-BWD's transient terms evaluated at fractional indicators (products of current
             # and previous indicators, fmin / fmax kinks) keep IPOPT from converging (docs/nlp.md).
@@ -333,27 +309,23 @@ class _NLPBase:
             names = [q[0] for q in m.signature.p]
             for nm in TRANSIENT_SCALES:
                 pm[names.index(nm)] = 0.0
-        p = lay.pack_p(inp.v, x0, pm, engine_max_torque_nm=table.engine_max_torque_nm if lifted else None,
-                       speed_rows=speed_rows_needed(lift.live) if lifted else None)
-        t0 = time.perf_counter()
-        with native_output_to_stderr(), built.progress(f"{self.method} {plugin} ({kind}, {n} steps)"):
-            sol = solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg)
-        stats = solver.stats()
-        meta = {"build_s": built.build_s, "solver_create_s": t_create,
-                "solve_s": time.perf_counter() - t0, "return_status": stats.get("return_status"),
-                "iter_count": stats.get("iter_count"), "success": bool(stats.get("success")),
-                "objective_fuel_g": float(sol["f"]),
-                "derivatives": built.derivatives.backend if built.derivatives is not None else "casadi-ad",
-                # wall time in each NLP function; the rest of solve_s is IPOPT itself (mostly MUMPS)
-                "function_wall_s": {k[len("t_wall_"):]: float(v) for k, v in stats.items()
-                                    if k.startswith("t_wall_") and k != "t_wall_total"},
+        sol = ocp.solve(x0, v, Terminal.exact(problem.soc_final), warm, p_model=pm, mask=mask,
+                        screen=table.screen, limits=limits, plugin=plugin,
+                        options=plugin_opts if plugin_opts is not None else self._ipopt_opts(),
+                        desc=f"{self.method} {plugin} ({kind}, {n} steps)", **extra)
+        st = sol.stats
+        meta = {"build_s": ocp.build_s, "solver_create_s": st["solver_create_s"],
+                "solve_s": st["solve_s"], "return_status": st["return_status"],
+                "iter_count": st["iter_count"], "success": st["success"],
+                "objective_fuel_g": sol.objective_g,
+                "derivatives": ocp.derivatives.backend if ocp.derivatives is not None else "casadi-ad",
+                "function_wall_s": st["function_wall_s"],
                 "transients_dropped": drop_transients, "relaxed_transients": treatment, "kink_width": kink_width,
                 **info}
         if lifted and self.options["lift_entropy_g"] > 0.0:
-            meta["lift_entropy_term_g"] = pair_entropy_g(np.asarray(sol["x"]).ravel()[lay.nw:],
-                                                         self.options["lift_entropy_g"])
-        d = lay.split_w(np.asarray(sol["x"]))
-        d["costate_kg_per_soc"] = costate_kg_per_soc(np.asarray(sol["lam_g"]), built)
+            meta["lift_entropy_term_g"] = pair_entropy_g(sol.appended, self.options["lift_entropy_g"])
+        d = dict(sol.blocks)
+        d["costate_kg_per_soc"] = sol.costate_kg_per_soc
         return m, inp, n, x0, table, d, meta
 
     def _fail_or_ok(self, meta):
@@ -373,7 +345,7 @@ class RelaxedNLP(_NLPBase):
         model's re-simulation of the fractional controls (argmax gear shown)."""
         m, inp, n, x0, table, d, meta = self._solve_relaxed(problem)
         status, msg = self._fail_or_ok(meta)
-        U = np.vstack([d["tau_eR_nm"], d["engine_on"], d["gear_w"]])
+        U = m.encoder.u_relaxed(d["tau_eR_nm"], d["engine_on"], d["gear_w"])
         frac = (d["gear_w"].max(axis=0) < 0.99) | ((d["engine_on"] > 0.01) & (d["engine_on"] < 0.99))
         meta["fractional_step_share"] = float(frac.mean())
         res = result_from_controls(m, inp, x0, U, method=self.method, cycle=problem.cycle.name,
@@ -388,14 +360,14 @@ class RelaxedNLP(_NLPBase):
         res.summary["resimulated_fuel_l"] = res.summary["fuel_l"]
         res.summary["fuel_l"] = bound_l
         res.summary["relaxed_fuel_l"] = bound_l
-        res.trajectory["nlp_soc"] = np.append(x0[0], d["soc"][:-1])
+        res.trajectory["nlp_soc"] = np.append(problem.soc_initial, d["soc"][:-1])
         res.trajectory["costate_kg_per_soc"] = d["costate_kg_per_soc"]
         return res
 
 
 @SOLVERS.register("nlp-rounded")
 class RoundedNLP(_NLPBase):
-    """Relaxed NLP + sum-up rounding (dwell, mask) + NLP in tau_eR with fixed integers."""
+    """Relaxed NLP + costate-guided integer recovery + NLP in tau_eR with fixed integers."""
 
     method = "nlp-rounded"
 
@@ -403,10 +375,7 @@ class RoundedNLP(_NLPBase):
         m, inp, n, x0, table, d, meta = self._solve_relaxed(problem)
         relaxed_ok = meta["success"]
         meta = {"relaxed": meta}
-        if self.options["gear_rounding"] == "costate":
-            res2 = self._costate_rounding(problem, x0, d, relaxed_ok, meta)
-        else:
-            res2 = self._weight_rounding(problem, table, d, meta)
+        res2 = self._costate_rounding(problem, x0, d, relaxed_ok, meta)
         if not relaxed_ok and res2.status == "ok":
             res2.message = ("relaxed stage did not converge (" + meta["relaxed"]["return_status"] +
                             "); rounded from its last iterate")
@@ -426,7 +395,7 @@ class RoundedNLP(_NLPBase):
             # scale is bisected below does as well (docs/nlp.md)
             lam = np.ones(n)
             source = "constant (relaxation not converged)"
-        soc_traj = np.append(x0[0], d["soc"][:-1])
+        soc_traj = np.append(problem.soc_initial, d["soc"][:-1])
         gear, en, tau, info = soc_targeting_lambda(m, inp, soc_traj, lam, n, problem.soc_final, x0=x0)
         meta["rounding_s"] = time.perf_counter() - t0
         meta["rounding"] = {"method": "costate", "price_source": source, **_scalars(info)}
@@ -434,26 +403,7 @@ class RoundedNLP(_NLPBase):
         other = info.get("other")
         if other:
             candidates.append(({"sequence": "other"}, other["gear"], other["engine_on"], other["tau_eR_nm"]))
-        return self._first_feasible(problem, candidates[: max(1, self.options["max_rounding_attempts"])], meta)
-
-    def _weight_rounding(self, problem, table, d, meta) -> Result:
-        """Sum-up / ratio rounding of the relaxed weights (dwell, mask)."""
-        m = problem.model
-
-        # If the rounded engine schedule cannot reach SoC_f, the fixed NLP is infeasible: bias
-        # the engine weights towards "on" where the relaxation used the engine at all and retry.
-        def candidates():
-            for bias in (0.0, 0.15, 0.3, 0.5)[: self.options["max_rounding_attempts"]]:
-                t0 = time.perf_counter()
-                e_w = np.where(d["engine_on"] > 1e-3, np.minimum(1.0, d["engine_on"] + bias), 0.0)
-                gear, en = round_modes(d["gear_w"], e_w, table.valid, self.options["min_dwell_steps"],
-                                       self.options["engine_min_dwell_steps"], problem.gear_initial,
-                                       problem.engine_on_initial,
-                                       m.components.ratios if self.options["gear_rounding"] == "ratio" else None)
-                meta["rounding_s"] = time.perf_counter() - t0
-                yield {"engine_bias": bias}, gear, en, d["tau_eR_nm"]
-
-        return self._first_feasible(problem, candidates(), meta)
+        return self._first_feasible(problem, candidates[: self.options["max_rounding_attempts"]], meta)
 
     def _first_feasible(self, problem, candidates, meta) -> Result:
         """The fixed-integer NLP of each candidate (label, gear, en, tau guess) in turn, until one
@@ -471,35 +421,24 @@ class RoundedNLP(_NLPBase):
     def resolve_fixed(self, problem, gear, en, tau_guess, meta=None) -> Result:
         """The NLP in tau_eR (and SoC, wheel brake) with gears and engine status fixed."""
         m, inp = problem.model, problem.inputs
-        n = inp.n_steps
-        x0 = problem.x0()
+        n, x0, v = inp.n_steps, problem.x0(), inp.v
         meta = dict(meta or {})
-        built = build_ocp(m, n, "fixed", tau_regularization=self.options["tau_regularization"])
-        solver, t_create = built.solver("ipopt", self._ipopt_opts())
-        ng = m.n_gears
-        G = np.zeros((ng, n))
-        G[np.asarray(gear) - 1, np.arange(n)] = 1.0
+        ocp = horizon_ocp(m, n, "fixed", tau_regularization=self.options["tau_regularization"])
         en = np.asarray(en, dtype=float)
-        tau0 = np.where(en > 0.5, np.clip(tau_guess, 0.0, TAU_UB_NM), 0.0)
-        U0 = controls_matrix(m, tau0, en, gear)
-        sim = rollout(m, inp, x0, U0)
-        bub, b0 = self._brake_guess(inp, sim, n)
-        lay = built.layout
-        w0 = lay.pack_w(np.append(sim["x"][0, 1:], sim["x_final"][0]), tau0, b0)
-        lo, hi = soc_window(m, n)
-        lbx = lay.pack_w(lo, np.zeros(n), np.zeros(n))
-        ubx = lay.pack_w(hi, np.where(en > 0.5, TAU_UB_NM, 0.0), bub)
-        lbx[n - 1] = ubx[n - 1] = problem.soc_final
-        p = lay.pack_p(inp.v, x0, m.default_p(), en, G)
-        t0 = time.perf_counter()
-        with native_output_to_stderr(), built.progress(f"{self.method} ipopt (fixed integers, {n} steps)"):
-            sol = solver(x0=w0, p=p, lbx=lbx, ubx=ubx, lbg=built.lbg, ubg=built.ubg)
-        st = solver.stats()
-        fixed = {"solve_s": time.perf_counter() - t0, "solver_create_s": t_create,
-                 "return_status": st.get("return_status"), "iter_count": st.get("iter_count"),
-                 "success": bool(st.get("success"))}
+        gear = np.asarray(gear, dtype=int)
+        terminal = Terminal.exact(problem.soc_final)
+        screen = ocp.screen(x0, v)
+        _, tau_max = ocp.limits(x0, terminal, screen, fixed=(en, gear))["tau_eR_nm"]
+        tau0 = np.where(en > 0.5, np.clip(tau_guess, 0.0, tau_max), 0.0)
+        sim = rollout(m, inp, x0, controls_matrix(m, tau0, en, gear))
+        warm = {"soc": np.append(sim["x"][0, 1:], sim["x_final"][0]), "tau_eR_nm": tau0,
+                "brake_w_nm": _brake_guess(m, v, sim, screen.outputs["brake_w_margin_nm"][0, 0])}
+        sol = ocp.solve(x0, v, terminal, warm, fixed=(en, gear), screen=screen, options=self._ipopt_opts(),
+                        desc=f"{self.method} ipopt (fixed integers, {n} steps)")
+        st = sol.stats
+        fixed = {k: st[k] for k in ("solve_s", "solver_create_s", "return_status", "iter_count", "success")}
         meta["fixed"] = fixed
-        dd = lay.split_w(np.asarray(sol["x"]))
+        dd = sol.blocks
         tau = np.where(en > 0.5, np.maximum(dd["tau_eR_nm"], 0.0), 0.0)
         U = controls_matrix(m, tau, en, gear)
         status, msg = ("ok", "") if fixed["success"] else (
@@ -507,8 +446,8 @@ class RoundedNLP(_NLPBase):
         res = result_from_controls(m, inp, x0, U, method=self.method, cycle=problem.cycle.name,
                                    status=status, message=msg, metadata=meta,
                                    soc_target=problem.soc_final)
-        res.trajectory["nlp_soc"] = np.append(x0[0], dd["soc"][:-1])
-        res.trajectory["costate_kg_per_soc"] = costate_kg_per_soc(np.asarray(sol["lam_g"]), built)
+        res.trajectory["nlp_soc"] = np.append(problem.soc_initial, dd["soc"][:-1])
+        res.trajectory["costate_kg_per_soc"] = sol.costate_kg_per_soc
         return res
 
 
@@ -538,7 +477,6 @@ class BonminMINLP(_NLPBase):
         tau = np.where(en > 0.5, np.maximum(d["tau_eR_nm"] - TAU_BACKOFF_NM, 0.0), 0.0)
         U = controls_matrix(m, tau, en, gear)
         status, msg = self._fail_or_ok(meta)
-        res = result_from_controls(m, inp, x0, U, method=self.method, cycle=problem.cycle.name,
-                                   status=status, message=msg, metadata=meta,
-                                   soc_target=problem.soc_final)
-        return res
+        return result_from_controls(m, inp, x0, U, method=self.method, cycle=problem.cycle.name,
+                                    status=status, message=msg, metadata=meta,
+                                    soc_target=problem.soc_final)

@@ -1,7 +1,9 @@
 """Per-step mode masks and an ECMS-like warm start, from batched evaluations of the model.
 
-A *mode* is (gear j, engine status e).  All candidate points of every step are evaluated in
-one batched call of the model's ``step``; nothing here re-writes an equation of the model.
+A *mode* is (engine status, gear).  The candidates of every step are those of the one
+enumerator, :mod:`phev_ocp.models.modes` (engine off in every usable gear, engine on at fractions
+of the full-load torque), and all of them are evaluated in one batched call of the model's
+``step``; nothing here re-writes an equation or a bound of the model.
 """
 from __future__ import annotations
 
@@ -9,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..models.modes import MARGIN_TOL, ModeScreen, candidates, screen_modes
 from ..models.signature import MARGIN_NAMES
 from ..results import controls_matrix, rollout
 
@@ -22,19 +25,23 @@ class ModeTable:
 
     Attributes
     ----------
+    screen : ModeScreen
+        The model's mode screen of the window at the initial SoC.
     valid : ndarray of bool, shape (2, n_gears, N)
-        ``valid[e, j, k]``: mode (gear j+1, engine e) has a feasible point at step k (evaluated
-        without shift/start transients and at the initial SoC).
+        ``valid[e, j, k]``: mode (engine e, gear j+1) has a feasible candidate at step k
+        (evaluated without shift/start transients and at the initial SoC).
     tau, en, gear : ndarray, shape (M, N)
-        Candidate controls (M candidates per step, gear 1-based).
+        Candidate controls (up to M candidates per step, gear 1-based; a step with fewer is
+        padded with infeasible entries of infinite fuel).
     fuel_kg, e_batt_j : ndarray, shape (M, N)
         Fuel and battery energy of each candidate.
     feasible : ndarray of bool, shape (M, N)
-    engine_max_torque_nm : ndarray, shape (n_gears, N)
-        The model's ``engine_torque_max_nm`` margin with the engine on at tau_eR = 0 in every
-        gear, i.e. the full-load torque at that gear's speed.
+    fuel_per_engine_work_kg_per_j : float
+        The lowest fuel per unit of delivered engine work among the feasible engine-on
+        candidates: the scale of the price of battery energy (inf if the engine never runs).
     """
 
+    screen: ModeScreen
     valid: np.ndarray
     tau: np.ndarray
     en: np.ndarray
@@ -42,7 +49,12 @@ class ModeTable:
     fuel_kg: np.ndarray
     e_batt_j: np.ndarray
     feasible: np.ndarray
-    engine_max_torque_nm: np.ndarray
+    fuel_per_engine_work_kg_per_j: float
+
+    @property
+    def engine_max_torque_nm(self) -> np.ndarray:
+        """(n_gears, N): the model's full-load torque in every gear (the screen's)."""
+        return self.screen.engine_max_torque_nm
 
     @property
     def gear_mask(self) -> np.ndarray:
@@ -55,69 +67,44 @@ class ModeTable:
         return self.valid[1].any(axis=0)
 
 
-def mode_table(model, inputs, soc0: float, n: int, n_tau: int = 9, tol: float = 1e-9) -> ModeTable:
-    """Evaluate every (gear, engine, tau_eR level) candidate of the first ``n`` steps in batch.
+def mode_table(model, v, soc0: float, n_tau: int = 9) -> ModeTable:
+    """Evaluate the candidates of every step of the window ``v`` (3 x N) in one batched call.
 
-    The engine torque levels are fractions of the full-load torque at the mode's speed (read
-    from the model's own ``engine_torque_max_nm`` margin at tau_eR = 0).
+    The candidates are :func:`phev_ocp.models.modes.candidates` with ``n_tau`` torque levels; a
+    mode is valid at a step if one of its candidates meets every margin but the SoC window.
     """
-    ng = model.n_gears
-    v = inputs.v[:, :n]
-    kk = np.arange(n)
-    # pass 1: every mode at tau_eR = 0 (gives EV points and the full-load torque)
-    gears = np.repeat(np.arange(1, ng + 1), 1)
-    cols_k, cols_g, cols_e = [], [], []
-    for e in (0, 1):
-        for j in gears:
-            cols_k.append(kk)
-            cols_g.append(np.full(n, j))
-            cols_e.append(np.full(n, e))
-    ck, cg, ce = (np.concatenate(a) for a in (cols_k, cols_g, cols_e))
-    out0 = _eval(model, soc0, np.zeros(ck.size), ce, cg, v[:, ck])
-    tmax_margin = out0["margins"][MARGIN_NAMES.index("engine_torque_max_nm")]
-    tmax = np.maximum(tmax_margin, 0.0)
-    on = ce == 1
-    engine_max = np.zeros((ng, n))
-    engine_max[cg[on] - 1, ck[on]] = tmax_margin[on]
-    # pass 2: engine-on candidates at fractions of full load
-    fr = np.linspace(0.0, 1.0, n_tau)[1:]
-    k2 = np.tile(ck[on], fr.size)
-    g2 = np.tile(cg[on], fr.size)
-    t2 = np.concatenate([f * tmax[on] for f in fr])
-    out2 = _eval(model, soc0, t2, np.ones(k2.size), g2, v[:, k2])
-    K = np.concatenate([ck, k2])
-    G = np.concatenate([cg, g2])
-    E = np.concatenate([ce, np.ones(k2.size)])
-    T = np.concatenate([np.zeros(ck.size), t2])
-    marg = np.hstack([out0["margins"], out2["margins"]])
+    v = np.asarray(v, float)
+    n = v.shape[1]
+    screen = screen_modes(model, v, soc=soc0)
+    per_step = [candidates(screen, k, n_tau) for k in range(n)]
+    K = np.concatenate([np.full(c.size, k) for k, c in enumerate(per_step)])
+    E = np.concatenate([c.engine_on for c in per_step])
+    G = np.concatenate([c.gear for c in per_step])
+    T = np.concatenate([c.tau_eR_nm for c in per_step])
+    enc = model.encoder
+    # no transient: the previous engine status and gear are the current ones
+    out = model.evaluate(enc.x(np.full(K.size, soc0), E, G), enc.u(T, E, G), v[:, K])
     keep = [i for i, m in enumerate(MARGIN_NAMES) if m not in _SOC_MARGINS]
-    feas = (marg[keep] >= -tol).all(axis=0)
-    fuel = np.concatenate([out0["fuel_kg"].ravel(), out2["fuel_kg"].ravel()])
-    pb = np.concatenate([out0["p_batt_w"].ravel(), out2["p_batt_w"].ravel()])
-    td = model.dt_s
-    # arrange candidates as (M, N): candidates of step k are the columns with K == k, in order
-    order = np.lexsort((np.arange(K.size), K))
-    m = K.size // n
-    def arr(a):
-        return a[order].reshape(n, m).T
-    valid = np.zeros((2, ng, n), dtype=bool)
+    feas = (out["margins"][keep] >= -MARGIN_TOL).all(axis=0)
+    valid = np.zeros((2, model.n_gears, n), dtype=bool)
     np.logical_or.at(valid, (E.astype(int), G - 1, K), feas)
-    return ModeTable(valid=valid, tau=arr(T), en=arr(E), gear=arr(G).astype(int),
-                     fuel_kg=arr(fuel), e_batt_j=arr(pb * td), feasible=arr(feas),
-                     engine_max_torque_nm=engine_max)
+    work = out["tau_e_nm"].ravel() * out["omega_e_radps"].ravel() * model.dt_s
+    fuel = out["fuel_kg"].ravel()
+    useful = feas & (E == 1) & (work > 0)
+    price = float(np.min(fuel[useful] / work[useful])) if useful.any() else np.inf
+    # candidates of step k are the columns with K == k, in order; padded to M per step
+    counts = np.bincount(K, minlength=n)
+    m = int(counts.max(initial=0))
+    row = np.arange(K.size) - np.repeat(np.cumsum(counts) - counts, counts)
 
+    def arr(a, pad, dtype=float):
+        o = np.full((m, n), pad, dtype=dtype)
+        o[row, K] = a
+        return o
 
-def _eval(model, soc0, tau, en, gear, v):
-    u = controls_matrix(model, tau, en, gear)
-    if model.extended:
-        # no transient: previous engine status and gear equal the current ones
-        x = np.zeros((model.nx, tau.size))
-        x[0] = soc0
-        x[1] = en
-        x[2:] = u[2:]
-    else:
-        x = np.full((1, tau.size), soc0)
-    return model.evaluate(x, u, v)
+    return ModeTable(screen=screen, valid=valid, tau=arr(T, 0.0), en=arr(E, 0.0), gear=arr(G, 1, int),
+                     fuel_kg=arr(fuel, np.inf), e_batt_j=arr(out["p_batt_w"].ravel() * model.dt_s, 0.0),
+                     feasible=arr(feas, False, bool), fuel_per_engine_work_kg_per_j=price)
 
 
 def ecms_warm_start(model, inputs, x0, soc_f: float, table: ModeTable, n: int,
@@ -125,10 +112,14 @@ def ecms_warm_start(model, inputs, x0, soc_f: float, table: ModeTable, n: int,
     """Per-step argmin of ``fuel + lambda * E_batt`` over the candidates, lambda bisected so that
     the re-simulated final SoC meets ``soc_f``.  Returns (U, info).
 
-    This is an integer, model-consistent control sequence (a warm start, not an optimum).
+    This is an integer, model-consistent control sequence (a warm start, not an optimum).  The
+    bisection starts from the model's own price scale: the best fuel per unit of engine work
+    among the candidates (``ModeTable.fuel_per_engine_work_kg_per_j``), doubled until it charges
+    enough.
     """
     fuel = np.where(table.feasible, table.fuel_kg, np.inf)
     none_ok = ~table.feasible.any(axis=0)
+
     def controls(lam):
         c = fuel + lam * table.e_batt_j
         if none_ok.any():
@@ -136,12 +127,15 @@ def ecms_warm_start(model, inputs, x0, soc_f: float, table: ModeTable, n: int,
         i = np.argmin(c, axis=0)
         cols = np.arange(n)
         return controls_matrix(model, table.tau[i, cols], table.en[i, cols], table.gear[i, cols])
+
     def soc_end(U):
         return float(rollout(model, inputs, x0, U)["x_final"][0])
-    lo, hi = 0.0, 2e-7  # kg/J; 1 J from fuel at 40 % costs 5.8e-8 kg
+
+    lo = 0.0
+    hi = table.fuel_per_engine_work_kg_per_j if np.isfinite(table.fuel_per_engine_work_kg_per_j) else 0.0
     U_lo, U_hi = controls(lo), controls(hi)
     s_lo, s_hi = soc_end(U_lo), soc_end(U_hi)
-    for _ in range(20):
+    for _ in range(20 if hi > 0 else 0):
         if s_hi >= soc_f:
             break
         hi *= 2

@@ -12,7 +12,7 @@ This module proposes the integer sequence from the model itself instead:
    ``e * n_gears + h - 1`` (DP's discrete-state index).  Engine-on modes use ``n_tau`` fractions
    of the full-load torque read from the model's ``engine_torque_max_nm`` margin at tau_eR = 0
    (as DP does); engine-off modes tau_eR = 0.  The SoC-independent outputs come from DP's compiled
-   :class:`~phev_ocp.methods.dp.ColumnEvaluator`; ``soc_next`` and the current / discriminant
+   :func:`~phev_ocp.methods.dp.tabulation_evaluator`; ``soc_next`` and the current / discriminant
    bounds from the model's battery Function at ``soc_traj[k]``: by default evaluated in one
    batched call on a per-step battery-power grid and interpolated linearly in P (DP's approach;
    ~1e-7 SoC worst case), or on every column (``battery="exact"``).
@@ -35,8 +35,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..codegen import ColumnEvaluator
 from ..results import controls_matrix, rollout
-from .dp import ColumnEvaluator, _battery_feasible, _eval_battery
+from .dp import COLUMN_OUTPUTS, battery_columns, battery_feasible, tabulation_evaluator
 
 #: Cost [kg] added per violated bound of a candidate: larger than any cycle's fuel, so the
 #: Viterbi minimises the number of violations first and fuel second.
@@ -233,11 +234,7 @@ def viterbi(C: np.ndarray, init: int | None = None) -> tuple[np.ndarray, float]:
 
 
 def _evaluator(model, threads: int) -> ColumnEvaluator:
-    key = ("nlp_sequence_evaluator", threads)
-    ev = model._cache.get(key)
-    if ev is None:
-        ev = model._cache[key] = ColumnEvaluator(model, codegen=True, threads=threads)
-    return ev
+    return tabulation_evaluator(model, codegen=True, threads=threads)
 
 
 def _init_mode(model, x0) -> int:
@@ -245,8 +242,7 @@ def _init_mode(model, x0) -> int:
         return 0
     if x0 is None:
         return 0  # engine off, gear 1: the problem files' defaults
-    x0 = np.asarray(x0, dtype=float).ravel()
-    return int(round(float(x0[1]))) * model.n_gears + int(np.argmax(x0[2:2 + model.n_gears]))
+    return int(model.encoder.x_mode(np.asarray(x0, dtype=float).ravel()))
 
 
 def _battery_by_step_table(model, soc_traj, ck, pb, n, dp_w) -> dict[str, np.ndarray]:
@@ -271,7 +267,7 @@ def _battery_by_step_table(model, soc_traj, ck, pb, n, dp_w) -> dict[str, np.nda
     off = np.concatenate([[0], np.cumsum(m)])
     kn = np.repeat(np.arange(n), m)
     jn = np.arange(off[-1]) - off[kn]
-    nodes = _eval_battery(model, soc_traj[kn], pmin[kn] + h[kn] * jn)
+    nodes = battery_columns(model, soc_traj[kn], pmin[kn] + h[kn] * jn)
     t = (pb - pmin[ck]) / h[ck]
     j = np.clip(np.floor(t).astype(np.int64), 0, m[ck] - 2)
     w = t - j
@@ -334,22 +330,18 @@ def transition_table(model, inputs, soc_traj, n: int, *, allowed=None, x0=None,
         raise ValueError(f"allowed must have shape (2, {G}, {n}), got {allowed.shape}")
     ev = _evaluator(model, threads)
     vv = np.ascontiguousarray(inputs.v[:, :n].T)
-    nx, nu = model.nx, model.nu
+    enc = model.encoder
 
-    # cheap pass: speed windows and full-load torque per (step, mode), no transient
+    def rows(a):  # the evaluator takes one point per row
+        return np.ascontiguousarray(a.T)
+
+    # cheap pass: speed windows and full-load torque per (step, mode), no transient (the
+    # previous mode is the mode)
     t0 = time.perf_counter()
-    e_c = np.repeat(np.arange(S) // G, n)
-    g_c = np.repeat(np.arange(S) % G + 1, n)
+    e_c, g_c = enc.mode_parts(np.repeat(np.arange(S), n))
     k_c = np.tile(np.arange(n), S)
-    m = k_c.size
-    X = np.zeros((m, nx))
-    X[:, 0] = soc_traj[k_c]
-    U = np.zeros((m, nu))
-    U[:, 1] = e_c
-    U[np.arange(m), 1 + g_c] = 1.0
-    if ext:
-        X[:, 1:] = U[:, 1:]
-    _, _, _, nspeed, tmax = ev(X, U, vv[k_c])
+    X, U = rows(enc.x(soc_traj[k_c], e_c, g_c)), rows(enc.u(0.0, e_c, g_c))
+    nspeed, tmax = ev(X, U, vv[k_c], model.default_p(), outputs=("n_speed_violated", "engine_torque_max_nm"))
     speed_ok = (nspeed == 0).reshape(S, n)
     tmax = np.maximum(tmax.reshape(S, n), 0.0)
     speed_ok[G:] &= tmax[G:] > 0.0
@@ -385,29 +377,22 @@ def transition_table(model, inputs, soc_traj, n: int, *, allowed=None, x0=None,
     col_l = np.concatenate([np.zeros(ng, dtype=np.int64), np.tile(np.arange(1, n_tau), ci_on.size)])
     ck = gk[col_g]
     cc = gc[col_g]
-    ce = cc // G
+    ce, cg = enc.mode_parts(cc)
     ctau = np.where(ce == 1, lv[col_l] * tmax[cc, ck], 0.0)
     nc = ck.size
-    X = np.zeros((nc, nx))
-    X[:, 0] = soc_traj[ck]
-    if ext:
-        cp = gp[col_g]
-        X[:, 1] = cp // G
-        X[np.arange(nc), 2 + cp % G] = 1.0
-    U = np.zeros((nc, nu))
-    U[:, 0] = ctau
-    U[:, 1] = ce
-    U[np.arange(nc), 2 + cc % G] = 1.0
+    # BWD's previous mode (-1) does not enter the model: any one packs
+    pe, pg = enc.mode_parts(np.maximum(gp[col_g], 0))
+    X, U = rows(enc.x(soc_traj[ck], pe, pg)), rows(enc.u(ctau, ce, cg))
     t0 = time.perf_counter()
-    fuel, pb, nviol, _, _ = ev(X, U, vv[ck])
+    fuel, pb, nviol = ev(X, U, vv[ck], model.default_p(), outputs=COLUMN_OUTPUTS)
     t_eval = time.perf_counter() - t0
     del X, U
     t0 = time.perf_counter()
     if battery == "exact":
-        bat = _eval_battery(model, soc_traj[ck], pb)
+        bat = battery_columns(model, soc_traj[ck], pb)
     else:
         bat = _battery_by_step_table(model, soc_traj, ck, pb, n, battery_dp_w)
-    bad_batt = ~_battery_feasible(model, bat)
+    bad_batt = ~battery_feasible(bat)
     dsoc = bat["soc_next"] - soc_traj[ck]
     t_batt = time.perf_counter() - t0
     bad_batt |= ~np.isfinite(dsoc)

@@ -19,7 +19,7 @@ Every row is linear, so the bilinear products become linear in ``z`` (the transp
 polytope of the two steps' mode weights).  At one-hot ``en``, ``g`` the marginals force ``z``
 onto the one pair of the sequence, so the NLP is the model there, transients included.  The
 weights of step k's pairs and its two transient numbers are NLP variables; the nonlinear stage
-is BWD's plus those two inputs, and the stage derivatives stay compiled (:mod:`.nlp_stage`).
+is BWD's plus those two inputs, and the stage derivatives stay compiled (:mod:`phev_ocp.ocp.derivatives`).
 
 Pairs are those between modes of the mode mask (:class:`.nlp_modes.ModeTable`).  At a
 standstill step (wheel at rest at both ends of the step, no wheel torque) every gear costs the
@@ -30,14 +30,15 @@ leave the mask (:func:`live_modes`).
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 import scipy.sparse as sps
 
+from ..models.modes import MARGIN_TOL, torque_fractions
 from ..models.signature import MARGIN_NAMES
-from .nlp_ocp import TAU_SCALE, BuiltOCP
+from ..ocp.horizon import HorizonOCP
 
 
 @dataclass
@@ -93,9 +94,9 @@ class TransitionLift:
         return z
 
 
-def _standstill(inputs, n: int) -> np.ndarray:
-    v = inputs.v[:, :n]
-    return (np.abs(v[1]) < 1e-9) & (np.abs(v[2]) < 1e-9) & (np.abs(v[0]) < 1e-9)
+def _standstill(v) -> np.ndarray:
+    """Steps with the wheel at rest at both ends and no wheel torque: every entry of ``v`` is 0."""
+    return np.all(np.abs(np.asarray(v, float)) < 1e-9, axis=0)
 
 
 def transition_pairs(valid: np.ndarray, standstill: np.ndarray, x0_mode: int):
@@ -128,31 +129,23 @@ def transition_pairs(valid: np.ndarray, standstill: np.ndarray, x0_mode: int):
 
 def lift_x0_mode(model, x0) -> int:
     """Mode ``e * n_gears + (gear - 1)`` of an EXT-BWD initial state."""
-    ng = model.n_gears
-    return int(round(float(x0[1]))) * ng + int(np.argmax(np.asarray(x0)[2:2 + ng]))
+    return int(model.encoder.x_mode(np.asarray(x0, float).ravel()))
 
 
-def _one_hot_points(model, x0, k, pm, cm, tau):
-    ng = model.n_gears
-    P = k.size
-    x = np.zeros((model.nx, P))
-    x[0] = x0[0]
-    x[1] = pm // ng
-    x[2 + pm % ng, np.arange(P)] = 1.0
-    u = np.zeros((model.nu, P))
-    u[0] = tau
-    u[1] = cm // ng
-    u[2 + cm % ng, np.arange(P)] = 1.0
-    return x, u
+def _one_hot_points(model, x0, pm, cm, tau):
+    enc = model.encoder
+    soc = enc.split_x(np.asarray(x0, float).ravel())["soc"]
+    (e_prev, g_prev), (e, g) = enc.mode_parts(pm), enc.mode_parts(cm)
+    return enc.x(np.full(np.size(pm), soc), e_prev, g_prev), enc.u(tau, e, g)
 
 
-def _at_zero_torque(model, inputs, x0, k, pm, cm, p_model) -> dict:
+def _at_zero_torque(model, v, x0, k, pm, cm, p_model) -> dict:
     """The model's outputs at the one-hot pairs with tau_eR = 0, in one batched call."""
-    x, u = _one_hot_points(model, x0, k, pm, cm, np.zeros(k.size))
-    return model.evaluate(x, u, inputs.v[:, k], p_model)
+    x, u = _one_hot_points(model, x0, pm, cm, np.zeros(k.size))
+    return model.evaluate(x, u, v[:, k], p_model)
 
 
-def feasible_pairs(model, inputs, x0, k, pm, cm, p_model, engine_max_torque_nm, n_tau: int = 9,
+def feasible_pairs(model, v, x0, k, pm, cm, p_model, engine_max_torque_nm, n_tau: int = 9,
                    at_zero_torque: dict | None = None) -> np.ndarray:
     """Which pairs have a feasible point: the model's ``step`` at the one-hot pair, with its
     transients, meets every margin but the SoC window at some engine torque (tau_eR = 0 and
@@ -164,16 +157,16 @@ def feasible_pairs(model, inputs, x0, k, pm, cm, p_model, engine_max_torque_nm, 
     ng = model.n_gears
     on = cm >= ng
     if at_zero_torque is None:
-        at_zero_torque = _at_zero_torque(model, inputs, x0, k, pm, cm, p_model)
+        at_zero_torque = _at_zero_torque(model, v, x0, k, pm, cm, p_model)
     tmax = np.maximum(engine_max_torque_nm[cm % ng, k], 0.0)
-    fr = np.linspace(0.0, 1.0, n_tau)[1:]
+    fr = torque_fractions(n_tau, include_zero=False)
     idx = np.concatenate([np.flatnonzero(on)] * fr.size)
     tau = np.concatenate([f * tmax[on] for f in fr])
-    x, u = _one_hot_points(model, x0, k[idx], pm[idx], cm[idx], tau)
-    margins = np.hstack([at_zero_torque["margins"], model.evaluate(x, u, inputs.v[:, k[idx]], p_model)["margins"]])
+    x, u = _one_hot_points(model, x0, pm[idx], cm[idx], tau)
+    margins = np.hstack([at_zero_torque["margins"], model.evaluate(x, u, v[:, k[idx]], p_model)["margins"]])
     idx = np.concatenate([np.arange(k.size), idx])
     keep = [i for i, name in enumerate(MARGIN_NAMES) if name not in ("soc_min", "soc_max")]
-    ok_col = (margins[keep] >= -1e-9).all(axis=0)
+    ok_col = (margins[keep] >= -MARGIN_TOL).all(axis=0)
     ok = np.zeros(k.size, dtype=bool)
     np.logical_or.at(ok, idx, ok_col)
     # a step none of whose pairs passes keeps them all (the NLP then reports the infeasibility)
@@ -231,32 +224,33 @@ def speed_rows_needed(live: np.ndarray) -> np.ndarray:
     return on.any(axis=0) & (live.any(axis=0) & ~on).any(axis=0)
 
 
-def transition_lift(model, inputs, valid: np.ndarray, x0: np.ndarray, lay, p_model,
+def transition_lift(model, v, valid: np.ndarray, x0: np.ndarray, lay, p_model,
                     engine_max_torque_nm: np.ndarray | None = None) -> TransitionLift:
-    """The lifted transitions of a problem (module doc) for the NLP layout ``lay``.
+    """The lifted transitions of the window ``v`` (3 x H) from ``x0`` (module doc) for the
+    horizon OCP's layout ``lay`` (:class:`~phev_ocp.ocp.horizon.HorizonLayout`).
 
     The transient constants come from one batched evaluation of ``model.step`` at the one-hot
     pairs with the model parameters ``p_model`` (its transient scales included).  With
     ``engine_max_torque_nm`` (``ModeTable.engine_max_torque_nm``) pairs without a feasible point
     are left out (:func:`feasible_pairs`).
     """
-    n, ng = lay.n, lay.n_gears
-    k, pm, cm = transition_pairs(valid, _standstill(inputs, n), lift_x0_mode(model, x0))
+    n, ng = lay.H, lay.n_gears
+    v = np.asarray(v, float)
+    k, pm, cm = transition_pairs(valid, _standstill(v), lift_x0_mode(model, x0))
     # the transient terms do not depend on SoC or torque: the tau_eR = 0 outputs give them
-    out = _at_zero_torque(model, inputs, x0, k, pm, cm, p_model)
+    out = _at_zero_torque(model, v, x0, k, pm, cm, p_model)
     r_c = np.asarray(out["r_c"]).ravel()
     tau_tr = np.asarray(out["tau_transient_nm"]).ravel()
     if engine_max_torque_nm is not None:
-        keep = feasible_pairs(model, inputs, x0, k, pm, cm, p_model, engine_max_torque_nm, at_zero_torque=out)
+        keep = feasible_pairs(model, v, x0, k, pm, cm, p_model, engine_max_torque_nm, at_zero_torque=out)
         k, pm, cm, r_c, tau_tr = k[keep], pm[keep], cm[keep], r_c[keep], tau_tr[keep]
     live, keep = live_modes(valid, k, pm, cm)
     k, pm, cm, r_c, tau_tr = k[keep], pm[keep], cm[keep], r_c[keep], tau_tr[keep]
     P = k.size
 
-    nw = lay.nw
+    nw = lay.w.size
     iz = nw + np.arange(P)
-    cols = lay.columns()
-    en_col, g_col, rc_col, tt_col = cols["engine_on"], cols["gear_w"], cols["r_c"], cols["tau_transient"]
+    en_col, g_col, rc_col, tt_col = (lay.w.index(name) for name in ("engine_on", "gear_w", "r_c", "tau_transient_nm"))
     gear_ok = live.any(axis=0)
     # The engine rows are needed only where some gear may run with the engine on or off.  Where
     # every usable gear has one engine status, the engine status is a sum of gear weights: the
@@ -299,19 +293,12 @@ def transition_lift(model, inputs, valid: np.ndarray, x0: np.ndarray, lay, p_mod
                 add_row(sel[pm[sel] % ng == j], g_col[j, s - 1])
         # where every pair of the step has the same constant, the variable's bounds
         # (:meth:`TransitionLift.transient_bounds`) fix it and the row would be empty
-        for const, col in ((r_c, rc_col[s]), (tau_tr / TAU_SCALE, tt_col[s])):
+        for const, col in ((r_c / lay.scale("r_c"), rc_col[s]), (tau_tr / lay.scale("tau_transient_nm"), tt_col[s])):
             if sel.size and np.ptp(const[sel]) > 0.0:
                 add_row(sel[const[sel] != 0.0], col, const)
     rows = sps.csr_matrix((vals, (r_i, c_i)), shape=(row, nw + P))
     return TransitionLift(step=k, prev_mode=pm, mode=cm, r_c=r_c, tau_transient_nm=tau_tr, rows=rows,
                           n_gears=ng, live=live)
-
-
-def _dm(a: sps.spmatrix) -> ca.DM:
-    a = sps.csc_matrix(a)
-    a.sort_indices()
-    sp = ca.Sparsity(a.shape[0], a.shape[1], a.indptr.tolist(), a.indices.tolist())
-    return ca.DM(sp, a.data.tolist())
 
 
 #: Shift inside the pair entropy's logarithm: keeps it finite at IPOPT's relaxed bound z >= -1e-8.
@@ -361,48 +348,12 @@ def pair_entropy_floor_g(lift: "TransitionLift", weight_g: float) -> float:
     return float(weight_g * sum(c * float(_phi()(1.0 / c)[0]) for c in counts))
 
 
-def with_lifted_transitions(built: BuiltOCP, lift: TransitionLift, entropy_weight_g: float = 0.0) -> BuiltOCP:
-    """``built`` (a relaxed NLP with ``lifted_transients``) plus the pair weights as variables
-    appended to ``w`` and ``lift.rows`` appended to ``g`` (= 0).  The stage derivatives are reused;
-    the new rows are constant and enter the Jacobian as they are.  With ``entropy_weight_g`` > 0 the
+def with_lifted_transitions(ocp: HorizonOCP, lift: TransitionLift, entropy_weight_g: float = 0.0) -> HorizonOCP:
+    """``ocp`` (a relaxed horizon OCP with ``lifted_transients``) plus the pair weights as
+    variables appended to ``w`` and ``lift.rows`` appended to ``g`` (= 0)
+    (:meth:`~phev_ocp.ocp.horizon.HorizonOCP.appending`).  With ``entropy_weight_g`` > 0 the
     objective gets the pair entropy term of :func:`pair_entropy_function`."""
-    lay = built.layout
-    if not lay.lifted_transients:
-        raise ValueError("the NLP was not built with lifted_transients")
-    nw, nz = lay.nw, lift.n_pairs
-    m_main = built.lbg.size
-    A = _dm(lift.rows)
-    # the NLP's own f and g stay one SX graph, as for the other kinds
-    zs = ca.SX.sym("z", nz)
-    xs = ca.vertcat(built.nlp["x"], zs)
-    entropy = pair_entropy_function(nz, entropy_weight_g) if entropy_weight_g > 0.0 else None
-    f = built.nlp["f"] + (entropy(zs)[0] if entropy is not None else 0)
-    nlp = {"x": xs, "p": built.nlp["p"], "f": f,
-           "g": ca.vertcat(built.nlp["g"], ca.mtimes(ca.SX(A), xs))}
-    x = ca.MX.sym("x", nw + nz)
-    p = ca.MX.sym("p", built.nlp["p"].size1())
-    lbg = np.concatenate([built.lbg, np.zeros(A.size1())])
-    derivs = built.derivatives
-    if derivs is not None:
-        # IPOPT reads the gradient as a dense vector: a structurally sparse output would leave
-        # the pair entries of its buffer unwritten
-        fg, gr = derivs.grad_f(x[:nw], p)
-        if entropy is not None:
-            ent_f, ent_grad, ent_hess = entropy(x[nw:])
-            fg = fg + ent_f
-        else:
-            ent_grad, ent_hess = ca.MX(nz, 1), ca.MX(nz, nz)
-        grad_f = ca.Function("nlp_grad_f", [x, p], [fg, ca.densify(ca.vertcat(gr, ent_grad))], ["x", "p"], ["f", "grad_f_x"])
-        gm, jm = derivs.jac_g(x[:nw], p)
-        jac = ca.vertcat(ca.horzcat(jm, ca.MX(m_main, nz)), ca.MX(A))
-        jac_g = ca.Function("nlp_jac_g", [x, p], [ca.vertcat(gm, ca.mtimes(A, x)), jac], ["x", "p"], ["g", "jac_g_x"])
-        lam_f = ca.MX.sym("lam_f")
-        lam_g = ca.MX.sym("lam_g", lbg.size)
-        hm = derivs.hess_lag(x[:nw], p, lam_f, lam_g[:m_main])
-        hess = ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [ca.diagcat(hm, lam_f * ent_hess)],
-                           ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
-        derivs = replace(derivs, grad_f=grad_f, jac_g=jac_g, hess_lag=hess)
-    ubg = np.concatenate([built.ubg, np.zeros(A.size1())])
-    return BuiltOCP(layout=lay, nlp=nlp, lbg=lbg, ubg=ubg, discrete=built.discrete + [False] * nz,
-                    build_s=built.build_s, n_g=built.n_g, derivatives=derivs)
-
+    if not ocp.options.lifted_transients:
+        raise ValueError("the OCP was not built with lifted_transients")
+    entropy = pair_entropy_function(lift.n_pairs, entropy_weight_g) if entropy_weight_g > 0.0 else None
+    return ocp.appending(lift.rows, lift.n_pairs, entropy)

@@ -85,7 +85,7 @@ class ClampedMap:
 
     ``function`` is the map as used by the model; ``raw`` is the bare interpolant of the clamped
     argument vector and :meth:`arguments` the clamp, so that a consumer can treat the interpolant
-    as one opaque node (the NLP's Hessian does, see :mod:`phev_ocp.methods.nlp_stage`).
+    as one opaque node (the NLP's Hessian does, see :mod:`phev_ocp.ocp.derivatives`).
     """
 
     name: str
@@ -195,6 +195,12 @@ class Components:
     def engine_max_torque(self) -> ca.Function:
         return _clamped_curve("engine_max_torque", self.params.engine.full_load_torque_nm,
                               "omega_e_radps", "tau_e_max_nm", self.kink_width)
+
+    @property
+    def engine_torque_ceiling_nm(self) -> float:
+        """The largest full-load torque at any speed: a bound that the full-load margin implies
+        for every gear mix (the curve is piecewise linear, so its maximum is a table node)."""
+        return float(np.max(self.params.engine.full_load_torque_nm.y))
 
     @cached_property
     def engine_drag_torque(self) -> ca.Function:

@@ -12,11 +12,14 @@ Conventions
   ``engine_on * n_gears + gear - 1`` (``0 .. 2 n_gears - 1``).  For EXT-BWD the mode of step
   ``k`` is the discrete state of step ``k + 1`` (eq. 34).
 * Batches are columns: ``x(soc=[...])`` returns ``(nx, n)``; a scalar call returns ``(nx,)``.
+* ``u`` ends with the wheel-brake control ``brake_w_nm`` (>= 0, N m at the wheels), 0 unless a
+  caller sets it: a method that brakes explicitly (the NLP) uses it, every other consumer packs 0.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import casadi as ca
 import numpy as np
 
 
@@ -60,7 +63,7 @@ class Encoder:
 
     @property
     def nu(self) -> int:
-        return 2 + self.n_gears
+        return 3 + self.n_gears
 
     @property
     def n_modes(self) -> int:
@@ -77,7 +80,9 @@ class Encoder:
 
     @property
     def u_rows(self) -> dict[str, slice]:
-        return {"tau_eR_nm": slice(0, 1), "engine_on": slice(1, 2), "gear": slice(2, 2 + self.n_gears)}
+        g = self.n_gears
+        return {"tau_eR_nm": slice(0, 1), "engine_on": slice(1, 2), "gear": slice(2, 2 + g),
+                "brake_w_nm": slice(2 + g, 3 + g)}
 
     # ---- symbolic split (models and transcriptions) --------------------------------------
     def split_x(self, x) -> dict:
@@ -91,10 +96,23 @@ class Encoder:
         return out
 
     def split_u(self, u) -> dict:
-        """``tau_eR_nm``, ``engine_on`` (scalars) and ``gear`` (one-hot block) of a ``u`` column."""
+        """``tau_eR_nm``, ``engine_on``, ``brake_w_nm`` (scalars) and ``gear`` (one-hot block) of a
+        ``u`` column."""
         r = self.u_rows
         return {"tau_eR_nm": u[r["tau_eR_nm"].start], "engine_on": u[r["engine_on"].start],
-                "gear": u[r["gear"]]}
+                "gear": u[r["gear"]], "brake_w_nm": u[r["brake_w_nm"].start]}
+
+    def x_symbolic(self, soc, engine_on_prev=None, gear_prev=None):
+        """A symbolic ``x`` column from its parts (EXT-BWD: ``engine_on_prev`` scalar and
+        ``gear_prev`` weights; BWD ignores them): the inverse of :meth:`split_x`."""
+        if not self.extended:
+            return ca.vertcat(soc)
+        return ca.vertcat(soc, engine_on_prev, gear_prev)
+
+    def u_symbolic(self, tau_eR_nm, engine_on, gear, brake_w_nm=0.0):
+        """A symbolic ``u`` column from its parts (``gear``: the weights): the inverse of
+        :meth:`split_u`."""
+        return ca.vertcat(tau_eR_nm, engine_on, gear, brake_w_nm)
 
     # ---- packing ------------------------------------------------------------------------
     def x(self, soc, engine_on_prev=0.0, gear_prev=1) -> np.ndarray:
@@ -117,28 +135,30 @@ class Encoder:
         """``x`` of a :class:`State`."""
         return self.x(state.soc, state.engine_on_prev, state.gear_prev)
 
-    def u(self, tau_eR_nm, engine_on, gear) -> np.ndarray:
-        """Control columns from engine torque reference, engine status and 1-based gear
-        (broadcast); ``(nu,)`` for scalars, ``(nu, n)`` for arrays."""
-        scalar = np.ndim(tau_eR_nm) == 0 and np.ndim(engine_on) == 0 and np.ndim(gear) == 0
-        tau, en, g = np.broadcast_arrays(np.asarray(tau_eR_nm, float), np.asarray(engine_on, float),
-                                         np.asarray(gear))
-        tau, en, g = tau.ravel(), en.ravel(), g.ravel().astype(int)
+    def u(self, tau_eR_nm, engine_on, gear, brake_w_nm=0.0) -> np.ndarray:
+        """Control columns from engine torque reference, engine status, 1-based gear and wheel
+        brake (broadcast); ``(nu,)`` for scalars, ``(nu, n)`` for arrays."""
+        scalar = all(np.ndim(a) == 0 for a in (tau_eR_nm, engine_on, gear, brake_w_nm))
+        tau, en, g, b = np.broadcast_arrays(np.asarray(tau_eR_nm, float), np.asarray(engine_on, float),
+                                            np.asarray(gear), np.asarray(brake_w_nm, float))
+        tau, en, g, b = tau.ravel(), en.ravel(), g.ravel().astype(int), b.ravel()
         self._check_gears(g)
         n = tau.size
+        r = self.u_rows
         U = np.zeros((self.nu, n))
-        U[0], U[1] = tau, en
-        U[2 + g - 1, np.arange(n)] = 1.0
+        U[r["tau_eR_nm"].start], U[r["engine_on"].start], U[r["brake_w_nm"].start] = tau, en, b
+        U[r["gear"].start + g - 1, np.arange(n)] = 1.0
         return U[:, 0] if scalar else U
 
-    def u_relaxed(self, tau_eR_nm, engine_on, gear_weights) -> np.ndarray:
+    def u_relaxed(self, tau_eR_nm, engine_on, gear_weights, brake_w_nm=0.0) -> np.ndarray:
         """Control columns with fractional gear weights ``(n_gears, n)`` (relaxations)."""
         gw = np.asarray(gear_weights, float).reshape(self.n_gears, -1)
         n = gw.shape[1]
+        r = self.u_rows
         U = np.zeros((self.nu, n))
-        U[0] = np.broadcast_to(np.asarray(tau_eR_nm, float).ravel(), (n,))
-        U[1] = np.broadcast_to(np.asarray(engine_on, float).ravel(), (n,))
-        U[2:] = gw
+        for name, val in (("tau_eR_nm", tau_eR_nm), ("engine_on", engine_on), ("brake_w_nm", brake_w_nm)):
+            U[r[name].start] = np.broadcast_to(np.asarray(val, float).ravel(), (n,))
+        U[r["gear"]] = gw
         return U
 
     # ---- decoding -----------------------------------------------------------------------
@@ -164,12 +184,15 @@ class Encoder:
         return State(float(d["soc"]), int(d["engine_on_prev"]), int(d["gear_prev"]) or 1)
 
     def decode_u(self, U) -> dict[str, np.ndarray]:
-        """``tau_eR_nm``, ``engine_on``, ``gear`` (1-based, argmax of the weights) and
-        ``gear_weights`` ``(n_gears, n)`` of control columns."""
+        """``tau_eR_nm``, ``engine_on``, ``gear`` (1-based, argmax of the weights),
+        ``gear_weights`` ``(n_gears, n)`` and ``brake_w_nm`` of control columns."""
         U = np.asarray(U, float)
         U2 = U.reshape(self.nu, -1)
-        out = {"tau_eR_nm": U2[0].copy(), "engine_on": U2[1].copy(),
-               "gear": np.argmax(U2[2:], axis=0) + 1, "gear_weights": U2[2:].copy()}
+        r = self.u_rows
+        gw = U2[r["gear"]]
+        out = {"tau_eR_nm": U2[r["tau_eR_nm"].start].copy(), "engine_on": U2[r["engine_on"].start].copy(),
+               "gear": np.argmax(gw, axis=0) + 1, "gear_weights": gw.copy(),
+               "brake_w_nm": U2[r["brake_w_nm"].start].copy()}
         if U.ndim == 1:
             out = {k: (v[:, 0] if k == "gear_weights" else v[0]) for k, v in out.items()}
         return out

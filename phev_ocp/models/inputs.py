@@ -40,6 +40,11 @@ class ExternalInputs:
         Steps where the demand was cut to the powertrain limit.
     speed_deficit_kmh : float
         Largest lag of the achieved speed behind the cycle.
+    worst_deficit_step : int
+        The step at whose end that lag occurs.
+    speed_deficit_tol_kmh : float
+        The largest lag a run may have and still be ``ok`` (the problem's
+        ``max_speed_deficit_kmh``); beyond it a Result is ``infeasible``.
     """
 
     cycle_name: str
@@ -54,6 +59,8 @@ class ExternalInputs:
     speed_deficit_kmh: float
     distance_km: float
     notices: tuple = field(default=())
+    worst_deficit_step: int = 0
+    speed_deficit_tol_kmh: float = 2.0
 
     @property
     def n_steps(self) -> int:
@@ -164,7 +171,12 @@ def build_shift_map(bwd: Model, n_speed: int = 61, n_torque: int = 81, soc: floa
 
 
 # ------------------------------------------------------------------------------------------
-def external_inputs(model: Model, cycle, soc_reference: float | None = None) -> ExternalInputs:
+#: Default of a problem's ``max_speed_deficit_kmh``.
+DEFAULT_SPEED_DEFICIT_TOL_KMH = 2.0
+
+
+def external_inputs(model: Model, cycle, soc_reference: float | None = None,
+                    speed_deficit_tol_kmh: float = DEFAULT_SPEED_DEFICIT_TOL_KMH) -> ExternalInputs:
     """Compute ``v_k`` for every step of ``cycle`` (a :class:`phev_ocp.cycles.Cycle`).
 
     For EXT-BWD with ``transient.include_m_add_flag = 1`` the wheel torque includes the
@@ -210,7 +222,11 @@ def external_inputs(model: Model, cycle, soc_reference: float | None = None) -> 
     def ok(t, vm, v_prev):
         return t <= 0 or deliverable(t, vm / rw, v_prev / rw)
 
-    for k in range(n):
+    from ..progress import progress
+
+    # long cycles take seconds here: show it (short ones would only flicker)
+    steps = progress(range(n), desc=f"{cycle.name}: external inputs", mininterval=0.5) if n > 20000 else range(n)
+    for k in steps:
         a = (speed[k + 1] - achieved[k]) / dt
         t, vm, ma = torque(achieved[k], a, k)
         demand[k] = t
@@ -234,7 +250,9 @@ def external_inputs(model: Model, cycle, soc_reference: float | None = None) -> 
     v_mean = 0.5 * (achieved[:-1] + achieved[1:])
     omega = v_mean / rw
     omega_prev = np.concatenate([[omega[0] if n else 0.0], omega[:-1]])
-    deficit = float(np.max(speed - achieved) * 3.6) if n else 0.0
+    lag = speed - achieved
+    deficit = float(np.max(lag) * 3.6) if n else 0.0
+    worst = int(max(np.argmax(lag) - 1, 0)) if n else 0  # the step that ends at that sample
     if sat.any():
         notices.append(f"{cycle.name}: {int(sat.sum())} steps asked for more wheel torque than the powertrain "
                        f"delivers; saturated at the limit, largest speed deficit {deficit:.2f} km/h")
@@ -245,4 +263,25 @@ def external_inputs(model: Model, cycle, soc_reference: float | None = None) -> 
         time_s=np.asarray(cycle.time_s[:-1], dtype=float), speed_mps=v_mean, accel_mps2=accel,
         grade_rad=grade, m_add_kg=m_add, demand_tau_w_nm=demand, saturated=sat,
         speed_deficit_kmh=max(deficit, 0.0), distance_km=float(np.sum(v_mean) * dt / 1000.0),
-        notices=tuple(notices))
+        notices=tuple(notices), worst_deficit_step=worst, speed_deficit_tol_kmh=float(speed_deficit_tol_kmh))
+
+
+def point_inputs(model: Model, speed_kmh: float, speed_prev_kmh: float | None = None,
+                 accel_mps2: float | None = None, grade_pct: float = 0.0,
+                 tau_w_nm: float | None = None) -> np.ndarray:
+    """External inputs ``v = (tau_w, omega_w, omega_w_prev)`` of one step from a vehicle state.
+
+    The previous speed and the acceleration imply each other over the model's step
+    (``accel = (speed - speed_prev) / T_d``; both absent: steady speed).  The wheel torque is
+    the road load of eq. 1 (without eq. 30's rotating masses) unless ``tau_w_nm`` is given.
+    """
+    dt = model.dt_s
+    rw = model.params.vehicle.wheel_radius_m
+    if speed_prev_kmh is None:
+        speed_prev_kmh = speed_kmh - (accel_mps2 or 0.0) * 3.6 * dt
+    if accel_mps2 is None:
+        accel_mps2 = (speed_kmh - speed_prev_kmh) / 3.6 / dt
+    grade = float(np.arctan(grade_pct / 100.0))
+    if tau_w_nm is None:
+        tau_w_nm = float(model.components.road_load(speed_kmh / 3.6, accel_mps2, grade, 0.0))
+    return np.array([tau_w_nm, speed_kmh / 3.6 / rw, speed_prev_kmh / 3.6 / rw])

@@ -221,7 +221,7 @@ def step_outputs(c: Components, extended: bool, x, u, v, p, dt_s: float = DEFAUL
     at the SX expressions ``x, u, v, p``, built from the components ``c``.
 
     ``build_model`` makes ``step`` from this.  A consumer that needs the same equations with a
-    different representation of a map (the NLP's Hessian, :mod:`phev_ocp.methods.nlp_stage`)
+    different representation of a map (the NLP's Hessian, :mod:`phev_ocp.ocp.derivatives`)
     calls it with its own ``Components``; the equations are still only those below.
 
     ``transients``, optional, is a pair ``(r_c, tau_transient_nm)`` that replaces the two ways
@@ -247,17 +247,20 @@ def _step_expressions(c: Components, extended: bool, x, u, v, p, td: float, tran
 
     xs, us = enc.split_x(x), enc.split_u(u)
     soc = xs["soc"]
-    tau_eR, en, g = us["tau_eR_nm"], us["engine_on"], us["gear"]
+    tau_eR, en, g, brake_w = us["tau_eR_nm"], us["engine_on"], us["gear"], us["brake_w_nm"]
     tau_w, omega_w, omega_w_prev = v[0], v[1], v[2]
     aux_w = p[0]
+    # the driveline carries the wheel torque less what the commanded wheel brake takes (0 unless
+    # a consumer brakes explicitly: then eq. 13's blending has nothing left to do)
+    tau_wd = tau_w + brake_w
 
     # eq. 2 and 3: gear-contracted speeds and input-shaft torque
     omega_mg = io * omega_w * ca.dot(g, h)
-    tau_is = ca.dot(g, c.input_shaft_torque(tau_w, omega_w))
+    tau_is = ca.dot(g, c.input_shaft_torque(tau_wd, omega_w))
     omega_e = en * omega_mg
 
     zero = ca.SX(0)
-    r_c = zero
+    r_c = r_c_on = zero  # r_c_on: r_c if the engine runs through the step (EN = 1)
     p_dyn = zero
     e_mcl = e_sync_s = e_sync_r = e_mg = e_on = zero
     p_eng_inertia = zero
@@ -287,12 +290,16 @@ def _step_expressions(c: Components, extended: bool, x, u, v, p, td: float, tran
 
         # eq. 16 and Appendix C: five transient modes.  The fractions are of the step they were
         # set for (rc_reference_step_s); the dead times they stand for do not change with T_d.
-        r_c = rc_scale * (t.rc_reference_step_s / td) * (engine_start * (same_gear * t.rc_engine_on_fraction
-                                          + sigma_m * t.rc_engine_on_shift_m_fraction
-                                          + shift_no_m * t.rc_engine_on_shift_no_m_fraction)
-                          + engine_stays * (sigma_m * t.rc_shift_m_fraction
-                                            + shift_no_m * t.rc_shift_no_m_fraction))
-        r_c = ca.fmin(r_c, 1.0)
+        def torque_reduction(start, stays):
+            r = rc_scale * (t.rc_reference_step_s / td) * (start * (same_gear * t.rc_engine_on_fraction
+                                            + sigma_m * t.rc_engine_on_shift_m_fraction
+                                            + shift_no_m * t.rc_engine_on_shift_no_m_fraction)
+                            + stays * (sigma_m * t.rc_shift_m_fraction
+                                       + shift_no_m * t.rc_shift_no_m_fraction))
+            return ca.fmin(r, 1.0)
+
+        r_c = torque_reduction(engine_start, engine_stays)
+        r_c_on = torque_reduction(1 - en_prev, en_prev)
 
         # eq. 21-24: main-clutch slip.  k_mcl = I_e / 2 (derivation in docs/models.md).
         i_e = prm.engine.inertia_kgm2
@@ -323,6 +330,7 @@ def _step_expressions(c: Components, extended: bool, x, u, v, p, td: float, tran
     tau_transient = (p_dyn + p_eng_inertia) / omega_guard
     if transients is not None:
         r_c, tau_transient = transients
+        r_c_on = r_c
     # eq. 15-16: delivered engine torque and M/G torque balance
     tau_e = en * tau_eR * (1 - r_c)
     delta_tau_e = tau_eR - tau_e
@@ -351,7 +359,7 @@ def _step_expressions(c: Components, extended: bool, x, u, v, p, td: float, tran
     }
     assert tuple(margins) == MARGIN_NAMES
 
-    p_tr_loss = tau_is * omega_mg - tau_w * omega_w
+    p_tr_loss = tau_is * omega_mg - tau_wd * omega_w
     out = {
         "fuel_kg": fuel_kg, "p_batt_w": p_batt, "battery_current_a": current,
         "tau_e_nm": tau_e, "delta_tau_e_nm": delta_tau_e, "tau_mg_nm": tau_mg, "tau_is_nm": tau_is,
@@ -360,6 +368,13 @@ def _step_expressions(c: Components, extended: bool, x, u, v, p, td: float, tran
         "p_batt_loss_w": current ** 2 * r_batt, "p_engine_inertia_w": p_eng_inertia,
         "e_mcl_j": e_mcl, "e_sync_s_j": e_sync_s, "e_sync_r_j": e_sync_r, "e_mg_sync_j": e_mg,
         "e_e_on_j": e_on, "p_dyn_loss_w": p_dyn, "r_c": r_c, "tau_transient_nm": tau_transient,
+        # the engine as if on (signature.OUTPUTS): omega_e = omega_MG, r_c at EN = 1
+        "engine_on_fuel_kg": c.fuel_map(omega_mg, tau_eR * (1 - r_c_on)) * td,
+        "engine_on_torque_max_nm": c.engine_max_torque(omega_mg) - tau_eR,
+        "engine_on_speed_min_radps": omega_mg - c.omega_idle,
+        "engine_on_speed_max_radps": c.omega_e_max - omega_mg,
+        "mg_torque_request_min_nm": tau_mg_req - tau_mg_min,
+        "brake_w_margin_nm": ca.fmax(-tau_w, 0.0) - brake_w,
     }
     assert tuple(out) == OUTPUT_NAMES
     if extended:

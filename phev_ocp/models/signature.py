@@ -59,6 +59,18 @@ OUTPUTS = (
     ("p_dyn_loss_w", "W", "transient power loss (eq. 18)"),
     ("r_c", "-", "engine torque reduction coefficient (eq. 16)"),
     ("tau_transient_nm", "N m", "M/G torque of the transient power, (p_dyn + p_engine_inertia) / omega_MG (eq. 15)"),
+    # The engine as if it ran through the step in this gear, whatever EN: exact relaxations of
+    # the on/off distinction build on them (the NLP's perspective, docs/nlp.md).  At EN = 1 each
+    # equals the output or margin it is named after; fuel_kg = EN * engine_on_fuel_kg at EN in {0, 1}.
+    ("engine_on_fuel_kg", "kg", "fuel of the step with the engine on at tau_eR (eq. 4 at EN = 1)"),
+    ("engine_on_torque_max_nm", "N m", "tau_e,max(omega_MG) - tau_eR: the full-load margin with the engine on"),
+    ("engine_on_speed_min_radps", "rad/s", "omega_MG - omega_idle: the idle-speed margin with the engine on"),
+    ("engine_on_speed_max_radps", "rad/s", "omega_e,max - omega_MG: the top-speed margin with the engine on"),
+    # Brake blending (eq. 13) without its kink: a consumer that brakes with the control brake_w_nm
+    # keeps the M/G request above its generator limit instead of letting the model clip it.
+    ("mg_torque_request_min_nm", "N m",
+     "tau_MG,req - tau_MG,min(omega_MG): >= 0 where the M/G takes its whole request, < 0 where the brakes blend in"),
+    ("brake_w_margin_nm", "N m", "max(-tau_w, 0) - brake_w: the wheel brake within the braking demand"),
 )
 OUTPUT_NAMES = tuple(o[0] for o in OUTPUTS)
 
@@ -100,7 +112,8 @@ def make_signature(extended: bool, n_gears: int = N_GEARS) -> Signature:
     if extended:
         x = x + (("engine_on_prev", "-"),) + tuple(
             (f"gear_prev_{j + 1}", "-") for j in range(n_gears))
-    u = (("tau_eR_nm", "N m"), ("engine_on", "-")) + gear_names(n_gears)
+    # the wheel brake is last, so that the positions before it do not depend on it
+    u = (("tau_eR_nm", "N m"), ("engine_on", "-")) + gear_names(n_gears) + (("brake_w_nm", "N m"),)
     v = (("tau_w_nm", "N m"), ("omega_w_radps", "rad/s"), ("omega_w_prev_radps", "rad/s"))
     p = (("aux_power_w", "W", 0.0),)
     if extended:

@@ -25,7 +25,7 @@ def bench_dp(args) -> dict:
     """
     from ..methods.dp import DPSolver
     from ..problem import load_problem, problems_dir
-    from ..results import atomic_write_text
+    from ..fileio import atomic_write_text
 
     preset = "dp_fast" if getattr(args, "fast", False) else "dp_paper"
     t0 = time.perf_counter()

@@ -1,7 +1,7 @@
 """``phev-ocp bench ecms``: controller step times and full-HDUDDS closed-loop times.
 
 Targets (issue 4): median step <= 2 ms for RB+ECMS, <= 2x that for RB+ECMS-EXT, and <= 5 s for a
-full HDUDDS simulation (controller + plant + re-simulation, after the one-off build).
+full HDUDDS simulation (controller + plant + the Result from the plant's log, after the one-off build).
 """
 from __future__ import annotations
 
@@ -21,26 +21,28 @@ def bench_ecms(args) -> dict:
     from ..controllers.ecms import controller_model
     from ..cycles import load_cycle
     from ..models.inputs import external_inputs
+    from ..fileio import atomic_write_text
     from ..params import load_params
+    from ..plants.backward import BackwardPlant
+    from ..plants.base import State
     from ..registry import CONTROLLERS, load_plugins
-    from ..results import atomic_write_text
-    from ..simulate import simulate
+    from ..closed_loop import simulate
 
     load_plugins()
     params = load_params()
-    plant = controller_model("ext-bwd", params)
+    model = controller_model("ext-bwd", params)
     cycle = load_cycle("hdudds")
-    inputs = external_inputs(plant, cycle)
-    x0 = plant.x_vector(0.30, 0, 1)
+    inputs = external_inputs(model, cycle)
+    start = State(soc=0.30, engine_on_prev=0, gear_prev=1)
     rows = {}
     for name in STRATEGIES:
         cls = CONTROLLERS.get(name)
         t0 = time.perf_counter()
         ctrl = cls(params=params, options={"soc_reference": 0.30},
-                   model=plant if cls.model_kind == "ext-bwd" else None)
+                   model=model if cls.model_kind == model.name else None)
         build_s = time.perf_counter() - t0
         t1 = time.perf_counter()
-        res = simulate(ctrl, plant, inputs, x0, method=name)
+        res = simulate(ctrl, BackwardPlant(model, inputs), start, method=name)
         sim_s = time.perf_counter() - t1
         m = res.metadata
         rows[name] = {

@@ -60,7 +60,7 @@ def _nlp_rows(prob_path, sets, cfg):
                          + (f" ({rel['lifted_pairs']} pairs)" if rel.get("lifted_pairs") else "")}
     rounded = {"status": r.status, "fuel_l": r.summary.get("fuel_l"), "soc_final": r.summary.get("soc_final"),
                "wall_s": wall,
-               "detail": f"{(r.metadata.get('rounding') or {}).get('method', 'sur/ratio')} recovery "
+               "detail": f"{(r.metadata.get('rounding') or {}).get('method', '-')} recovery "
                          f"(price: {(r.metadata.get('rounding') or {}).get('price_source', '-')}), "
                          f"fixed NLP {fixed.get('return_status')}, {fixed.get('iter_count')} it" +
                          (f"; {r.message}" if r.message else "")}
@@ -158,7 +158,7 @@ def reproduce_nlp(args) -> int:
           f"IPOPT `max_wall_time` {cfg['ipopt_wall_s']:.0f} s per IPOPT solve, "
           f"{cfg['rounding_attempts']} rounding attempt(s).  Bonmin (B-BB) `time_limit` {cfg['bonmin_time_s']:.0f} s.",
           "'relaxed' is the NLP objective of the relaxation (gears/engine in [0,1]; for EXT-BWD the transient "
-          "terms as the detail says: `lifted` over mode transitions, docs/nlp.md 'Lifted transitions'); 'rounded' is the integer "
+          "terms as the detail says: `dropped` or `lifted`, docs/nlp.md 'EXT-BWD's transient terms'); 'rounded' is the integer "
           "solution re-simulated through the model.  A row with status `failed` did not converge: the detail "
           "column gives the solver's return status; its fuel is that of the last iterate and is not a valid result.",
           "", "## Full cycles, CS mode (SoC 0.30 -> DP's SoC(t_f) for the target 0.30)", "",

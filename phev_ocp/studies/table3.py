@@ -71,11 +71,12 @@ def reproduce_table3(args) -> int:
     from ..controllers.ecms import EcmsDpLambda, dp_lambda_along_path
     from ..cycles import BUILTIN_CYCLES
     from ..errors import project_root
+    from ..fileio import atomic_write_text
+    from ..plants.backward import BackwardPlant
     from ..problem import load_problem, make_solver
     from ..progress import note
     from ..registry import CONTROLLERS, SOLVERS, load_plugins
-    from ..results import atomic_write_text
-    from ..simulate import simulate, soc_corrected_fuel
+    from ..closed_loop import simulate, soc_corrected_fuel
 
     load_plugins()
     preset = "dp_fast" if args.fast else "dp_paper"
@@ -86,19 +87,19 @@ def reproduce_table3(args) -> int:
     for cyc in sorted(BUILTIN_CYCLES):
         prob_path = project_root() / "problems" / f"{cyc}_ext_bwd.yaml"
         prob = load_problem(prob_path, {"solver": preset})
-        plant, inputs, x0 = prob.model, prob.inputs, prob.x0()
+        model, inputs = prob.model, prob.inputs
+        plant, start = BackwardPlant(model, inputs), model.encoder.state_of(prob.x0())
         soc_r = prob.soc_initial
         rows = []
         for name, label in STRATEGIES:
             cls = CONTROLLERS.get(name)
-            shared = plant if cls.model_kind == plant.name else None
+            shared = model if cls.model_kind == model.name else None
 
             def make(sr, cls=cls, shared=shared):
-                return cls(params=plant.params, options={"soc_reference": sr}, model=shared)
+                return cls(params=model.params, options={"soc_reference": sr}, model=shared)
 
-            res = simulate(make(soc_r), plant, inputs, x0, method=name, soc_target=soc_r,
-                           desc=f"{cyc} {name}")
-            corr = soc_corrected_fuel(make, plant, inputs, x0, soc_r, res)
+            res = simulate(make(soc_r), plant, start, method=name, soc_target=soc_r, desc=f"{cyc} {name}")
+            corr = soc_corrected_fuel(make, plant, start, soc_r, res)
             s = res.summary
             rows.append({"strategy": name, "label": label, "status": res.status, "fuel_l": s["fuel_l"],
                          "soc_final": s["soc_final"], "n_engine_on": s["n_engine_on"],
@@ -144,10 +145,10 @@ def reproduce_table3(args) -> int:
             if usable:
                 dp_pts.append((float(dres.summary["soc_final"]), float(dres.summary["fuel_l"])))
                 if at_target and vf is not None:
-                    lam = dp_lambda_along_path(dres, vf, plant)
+                    lam = dp_lambda_along_path(dres, vf, model)
                     for at in ("path", "state"):
-                        c = EcmsDpLambda(params=plant.params, options={"lambda_kg": lam.tolist(),
-                                                                       "lambda_at": at}, model=plant)
+                        c = EcmsDpLambda(params=model.params, options={"lambda_kg": lam.tolist(),
+                                                                       "lambda_at": at}, model=model)
                         c.attach_value_function(vf, dres)
                         lam_ctrls.append((at, c))
         for r in rows:
@@ -160,7 +161,7 @@ def reproduce_table3(args) -> int:
             r["n_g_change_pct"] = 100.0 * (r["n_gear_shifts"] / base_ng - 1.0) if base_ng else float("nan")
         lam_rows = []
         for at, lam_ctrl in lam_ctrls:
-            lres = simulate(lam_ctrl, plant, inputs, x0, method="ecms-dp-lambda", soc_target=soc_r,
+            lres = simulate(lam_ctrl, plant, start, method="ecms-dp-lambda", soc_target=soc_r,
                             desc=f"{cyc} ecms-dp-lambda ({at})")
             s = lres.summary
             opt, extrap = interpolate_optimum(dp_pts, s["soc_final"])

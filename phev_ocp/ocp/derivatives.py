@@ -1,18 +1,18 @@
-"""One step ("stage") of the full-cycle NLP and its exact derivatives, compiled once.
+"""Exact derivatives of a horizon OCP, compiled once per stage.
 
-The NLP's objective and constraints are a sum / stack of identical stages: stage ``k`` reads the
-variables of step ``k`` and the SoC, engine status and gear weights of step ``k - 1`` (the EXT-BWD
-previous-state inputs).  Differentiating the whole SX graph of a 1060-step NLP made every Hessian
-evaluation run ~190 calls into interpolant-derivative Functions per step through CasADi's virtual
-machine (0.25 s per Hessian on hdudds).  Here the stage's gradient, Jacobian and Lagrangian
-Hessian are built once from the *same* model ``step`` expression, generated as C
-(:mod:`phev_ocp.codegen`), mapped over the horizon and scattered into the global sparse
-matrices by constant selection matrices.  IPOPT receives them through ``nlpsol``'s ``grad_f``,
-``jac_g`` and ``hess_lag`` options; the values are those CasADi's own AD would give (tested).
+The OCP's objective and constraints are a sum / stack of identical stages: stage ``k`` reads the
+variables of step ``k`` and the SoC, engine status and gear weights of step ``k - 1`` (EXT-BWD's
+previous-state inputs), plus an optional terminal term of the last SoC.  Differentiating the whole
+SX graph of a 1060-step NLP made every Hessian evaluation run ~190 calls into
+interpolant-derivative Functions per step through CasADi's virtual machine (0.25 s per Hessian on
+hdudds).  Here the stage's gradient, Jacobian and Lagrangian Hessian are built once from the
+*same* model ``step`` expression, generated as C (:mod:`phev_ocp.codegen`), mapped over the
+horizon and scattered into the global sparse matrices by constant selection matrices.  IPOPT
+receives them through ``nlpsol``'s ``grad_f``, ``jac_g`` and ``hess_lag`` options; the values are
+those CasADi's own AD would give (tested).
 
-Stage variables, in this order: previous step ``(soc, engine_on, gear_1..n)`` then current step
-``(soc, tau/TAU_SCALE, brake/TAU_SCALE, engine_on, gear_1..n)``.  For the ``fixed`` kind only the
-SoC, torque and brake entries are variables (engine and gears are parameters).
+Which stage inputs are NLP variables (and where they sit in the NLP vector) is the caller's
+layout (:mod:`.horizon`); this module only assembles.
 
 Map lifting
 -----------
@@ -39,9 +39,10 @@ from .. import codegen
 from ..models.components import Components
 from ..models.powertrain import step_outputs
 
+
 @dataclass
 class StageDerivatives:
-    """Mapped, compiled stage functions and the scatter matrices of one (model, N, kind)."""
+    """Mapped, compiled stage functions of one horizon OCP and the NLP Functions made of them."""
 
     grad_f: ca.Function
     jac_g: ca.Function
@@ -52,32 +53,51 @@ class StageDerivatives:
     stage_hess: ca.Function  # (y, zp, z, v, pm, sigma, lam) -> Hessian nonzeros, one stage
 
 
-def stage_variable_index(n: int, ng: int, integers_are_variables: bool, n_transient: int = 0) -> np.ndarray:
-    """Global index into ``w`` of every stage variable at every step, shape (n_stage_vars, N); -1
-    where the stage variable is not an NLP variable (the previous step of step 0).
-    ``n_transient`` per-step variables (lifted transients) follow the gear weights in ``w``."""
-    k = np.arange(n)
-    prev_ok = k >= 1
-    rows = []
-    if integers_are_variables:
-        rows.append(np.where(prev_ok, k - 1, -1))                       # soc of step k-1
-        rows.append(np.where(prev_ok, 3 * n + k - 1, -1))               # engine_on of step k-1
-        for j in range(ng):
-            rows.append(np.where(prev_ok, 4 * n + (k - 1) * ng + j, -1))  # gear j of step k-1
-        rows += [k, n + k, 2 * n + k, 3 * n + k]
-        rows += [4 * n + k * ng + j for j in range(ng)]
-        rows += [(4 + ng + i) * n + k for i in range(n_transient)]
-    else:
-        rows.append(np.where(prev_ok, k - 1, -1))
-        rows += [k, n + k, 2 * n + k]
-    return np.vstack(rows)
+@dataclass(frozen=True)
+class StageVariables:
+    """Which entries of the stage inputs ``zp`` and ``z`` are NLP variables, and where they sit.
+
+    Attributes
+    ----------
+    zp_mask, z_mask : tuple of bool
+        Per entry of ``zp`` / ``z``: an NLP variable (True) or a parameter of the stage.
+    index : ndarray of int, shape (n_stage_vars, N)
+        Global index into ``w`` of every stage variable (``zp``'s then ``z``'s, masked) at every
+        step; -1 where it is not a variable at that step (the previous step of step 0).
+    """
+
+    zp_mask: tuple
+    z_mask: tuple
+    index: np.ndarray
+
+    def vector(self, zp, z):
+        """The stage-variable vector (``zp``'s then ``z``'s variables)."""
+        return ca.vertcat(*[zp[i] for i, m in enumerate(self.zp_mask) if m],
+                          *[z[i] for i, m in enumerate(self.z_mask) if m])
+
+    def split_back(self, ys, zp, z):
+        """``zp`` and ``z`` with their variable entries replaced by those of ``ys``."""
+        it = iter(range(ys.size1()))
+        zp_s = ca.vertcat(*[ys[next(it)] if m else zp[i] for i, m in enumerate(self.zp_mask)])
+        z_s = ca.vertcat(*[ys[next(it)] if m else z[i] for i, m in enumerate(self.z_mask)])
+        return zp_s, z_s
+
+    def vector_mx(self, Zp, Z):
+        """The stage-variable rows of the per-step input matrices (one column per step)."""
+        return ca.vertcat(*[Zp[i, :] for i, m in enumerate(self.zp_mask) if m],
+                          *[Z[i, :] for i, m in enumerate(self.z_mask) if m])
 
 
-def stage_variables(zp, z, integers_are_variables: bool):
-    """The stage-variable vector (see module doc) from the previous / current stage inputs."""
-    if integers_are_variables:
-        return ca.vertcat(zp, z)
-    return ca.vertcat(zp[0], z[0], z[1], z[2])
+@dataclass(frozen=True)
+class TerminalTerm:
+    """A term ``T(w[index], p[p_rows])`` of one NLP variable added to the objective.
+
+    ``fun(s, pt) -> value`` is an SX Function of one scalar and the parameter rows ``p_rows``.
+    """
+
+    fun: ca.Function
+    index: int
+    p_rows: slice
 
 
 def _scatter(idx_local: np.ndarray, glob: np.ndarray, n_local: int, n_glob: int, n: int) -> sps.csc_matrix:
@@ -131,8 +151,8 @@ class _TaylorMapComponents(Components):
 
 def map_lifted_stage(model, stage_expressions, kink_width: float = 0.0) -> LiftedStage:
     """The stage of ``stage_expressions(step) -> (zp, z, v, pm, f, g)`` with its 2-D maps lifted
-    (module doc).  ``step(x, u, v, p)`` is handed the model's equations with Taylor maps (and the
-    rounded corners of ``Components.kink_width``)."""
+    (module doc).  ``step(x, u, v, p, transients)`` is handed the model's equations with Taylor
+    maps (and the rounded corners of ``Components.kink_width``)."""
     comp = _TaylorMapComponents(model.params, kink_width)
 
     def step(x, u, v, p, transients=None):
@@ -141,23 +161,23 @@ def map_lifted_stage(model, stage_expressions, kink_width: float = 0.0) -> Lifte
     zp, z, vk, pm, f, g = stage_expressions(step)
     q = ca.vertcat(*[c[0] for c in comp.coefficients])
     qdef = ca.vertcat(*[c[1] for c in comp.coefficients])
-    return LiftedStage(taylor=ca.Function("nlp_stage_taylor", [zp, z, vk, pm, q], [f, g]),
-                       point=ca.Function("nlp_stage_taylor_point", [zp, z, vk, pm], [qdef]))
+    return LiftedStage(taylor=ca.Function("ocp_stage_taylor", [zp, z, vk, pm, q], [f, g]),
+                       point=ca.Function("ocp_stage_taylor_point", [zp, z, vk, pm], [qdef]))
 
 
-def build_stage_derivatives(stage_fun: ca.Function, n: int, ng: int, nw: int, n_p: int, m_per: int,
-                            integers_are_variables: bool, args_mx, compile_c: bool = True,
-                            lifted: LiftedStage | None = None, n_transient: int = 0) -> StageDerivatives:
+def build_stage_derivatives(stage_fun: ca.Function, variables: StageVariables, nw: int, n_p: int,
+                            args_mx, *, compile_c: bool = True, lifted: LiftedStage | None = None,
+                            terminal: TerminalTerm | None = None) -> StageDerivatives:
     """Compile the stage derivatives of ``stage_fun`` and assemble the NLP's derivative Functions.
 
     Parameters
     ----------
     stage_fun : casadi.Function
         SX Function ``(zp, z, v, pm) -> (f, g)`` of one stage.
-    n, ng, nw, n_p, m_per : int
-        Steps, gears, NLP variables, NLP parameters, constraints per stage.
-    integers_are_variables : bool
-        False for the fixed-integer NLP.
+    variables : StageVariables
+        Which stage inputs are NLP variables, and their global indices per step.
+    nw, n_p : int
+        NLP variables and NLP parameters.
     args_mx : callable
         ``args_mx(x, p) -> (Zp, Z, V, PM)``: the stage inputs of every step as MX matrices.
     compile_c : bool
@@ -166,21 +186,22 @@ def build_stage_derivatives(stage_fun: ca.Function, n: int, ng: int, nw: int, n_
     lifted : LiftedStage, optional
         The same stage with lifted maps (:func:`map_lifted_stage`): the derivatives are taken of
         it, with one evaluation per map instead of one per seed direction.
-    n_transient : int
-        Per-step lifted-transient variables at the end of the stage's ``z``
-        (:func:`stage_variable_index`).
+    terminal : TerminalTerm, optional
+        A term of one variable added to the objective (its derivatives by CasADi's AD).
     """
+    n = variables.index.shape[1]
+    m_per = stage_fun.size1_out(1)
     zp = ca.SX.sym("zp", stage_fun.size1_in(0))
     z = ca.SX.sym("z", stage_fun.size1_in(1))
     v = ca.SX.sym("v", stage_fun.size1_in(2))
     pm = ca.SX.sym("pm", stage_fun.size1_in(3))
     sigma = ca.SX.sym("sigma")
     lam = ca.SX.sym("lam", m_per)
-    nv = stage_variables(zp, z, integers_are_variables).size1()
+    nv = variables.vector(zp, z).size1()
     # derivatives w.r.t. the stage-variable vector built from zp and z: substitute through a
     # fresh symbol so that ca.jacobian sees a purely symbolic argument
     ys = ca.SX.sym("y", nv)
-    zp_s, z_s = _split_back(ys, zp, z, integers_are_variables)
+    zp_s, z_s = variables.split_back(ys, zp, z)
     if lifted is None:
         f_y, g_y = stage_fun(zp_s, z_s, v, pm)
         grad = ca.gradient(f_y, ys)
@@ -203,29 +224,27 @@ def build_stage_derivatives(stage_fun: ca.Function, n: int, ng: int, nw: int, n_
 
     ins_y = [ys, zp, z, v, pm]
     # IPOPT asks for the gradient and the Jacobian separately: one Function each
-    d0 = ca.Function("nlp_stage_grad", ins_y, [f_y, ca.densify(grad)])
-    d1 = ca.Function("nlp_stage_jac", ins_y, [g_y, nzs(jac)])
-    d2 = ca.Function("nlp_stage_hess", ins_y + [sigma, lam], [nzs(hess)])
-    compiled = codegen.compiled_functions([d0, d1, d2], "nlp_stage", "nlp") if compile_c else None
+    d0 = ca.Function("ocp_stage_grad", ins_y, [f_y, ca.densify(grad)])
+    d1 = ca.Function("ocp_stage_jac", ins_y, [g_y, nzs(jac)])
+    d2 = ca.Function("ocp_stage_hess", ins_y + [sigma, lam], [nzs(hess)])
+    compiled = codegen.compiled_functions([d0, d1, d2], "ocp_stage", "nlp") if compile_c else None
     backend = "c" if compiled else "casadi-vm"
     if compiled:
         d0, d1, d2 = (compiled[f.name()] for f in (d0, d1, d2))
     threads = max(1, min(os.cpu_count() or 1, 8))
     d0m, d1m, d2m = (d.map(n, "thread", threads) for d in (d0, d1, d2))
 
-    gidx = stage_variable_index(n, ng, integers_are_variables, n_transient)  # (nv, n)
+    gidx = variables.index  # (nv, n)
     # gradient: entry i of stage k adds to w[gidx[i, k]]
     A_grad = _scatter(np.arange(nv), gidx, nv, nw, n)
     # Jacobian: stage k's rows are k*m_per + r; columns are global; no two stages share an entry
-    jr, jc = sp_j.get_triplet()
-    jr, jc = np.asarray(jr), np.asarray(jc)
+    jr, jc = (np.asarray(a) for a in sp_j.get_triplet())
     J_rows = jr[:, None] + m_per * np.arange(n)[None, :]
     J_cols = gidx[jc, :]
     keep = J_cols >= 0
     sp_J = ca.Sparsity.triplet(m_per * n, nw, J_rows[keep].tolist(), J_cols[keep].tolist())
     # position of every kept contribution among sp_J's (column-major) nonzeros
-    lin = J_cols[keep] * (m_per * n) + J_rows[keep]
-    order_J = _nz_positions(sp_J, lin)
+    order_J = _nz_positions(sp_J, J_cols[keep] * (m_per * n) + J_rows[keep])
     sel_J = (np.arange(n)[None, :] * jr.size + np.arange(jr.size)[:, None])[keep]
     perm = np.empty(order_J.size, dtype=np.int64)
     perm[order_J] = sel_J
@@ -244,19 +263,30 @@ def build_stage_derivatives(stage_fun: ca.Function, n: int, ng: int, nw: int, n_
     x = ca.MX.sym("x", nw)
     p = ca.MX.sym("p", n_p)
     Zp, Z, V, PM = args_mx(x, p)
-    Y = _stage_y_mx(Zp, Z, integers_are_variables)
+    Y = variables.vector_mx(Zp, Z)
     F, GR = d0m(Y, Zp, Z, V, PM)
     G, JV = d1m(Y, Zp, Z, V, PM)
-    grad_f = ca.Function("nlp_grad_f", [x, p], [ca.sum2(F), ca.mtimes(ca.DM(A_grad), ca.vec(GR))],
-                         ["x", "p"], ["f", "grad_f_x"])
-    jv = ca.vec(JV)
-    jac_g = ca.Function("nlp_jac_g", [x, p], [ca.vec(G), ca.MX(sp_J, jv[perm.tolist()])],
-                        ["x", "p"], ["g", "jac_g_x"])
+    f_all = ca.sum2(F)
+    grad_all = ca.mtimes(ca.DM(A_grad), ca.vec(GR))
     lam_f = ca.MX.sym("lam_f")
     lam_g = ca.MX.sym("lam_g", m_per * n)
     HV = d2m(Y, Zp, Z, V, PM, ca.repmat(lam_f, 1, n), ca.reshape(lam_g, m_per, n))
-    hess_lag = ca.Function("nlp_hess_l", [x, p, lam_f, lam_g],
-                           [ca.MX(sp_H, ca.mtimes(ca.DM(A_H), ca.vec(HV)))],
+    hess_all = ca.MX(sp_H, ca.mtimes(ca.DM(A_H), ca.vec(HV)))
+    if terminal is not None:
+        s = ca.SX.sym("s")
+        pt = ca.SX.sym("pt", terminal.fun.size1_in(1))
+        t_val = terminal.fun(s, pt)
+        t_fun = ca.Function("ocp_terminal", [s, pt], [t_val, ca.gradient(t_val, s), ca.hessian(t_val, s)[0]])
+        tv, tg, th = t_fun(x[terminal.index], p[terminal.p_rows])
+        e = ca.DM(ca.Sparsity.triplet(nw, 1, [terminal.index], [0]), 1.0)
+        f_all = f_all + tv
+        grad_all = grad_all + e * tg
+        hess_all = hess_all + ca.mtimes(e, e.T) * (lam_f * th)
+    grad_f = ca.Function("nlp_grad_f", [x, p], [f_all, ca.densify(grad_all)], ["x", "p"], ["f", "grad_f_x"])
+    jv = ca.vec(JV)
+    jac_g = ca.Function("nlp_jac_g", [x, p], [ca.vec(G), ca.MX(sp_J, jv[perm.tolist()])],
+                        ["x", "p"], ["g", "jac_g_x"])
+    hess_lag = ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [hess_all],
                            ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
     return StageDerivatives(grad_f=grad_f, jac_g=jac_g, hess_lag=hess_lag, backend=backend,
                             stage_grad=d0, stage_jac=d1, stage_hess=d2)
@@ -269,17 +299,3 @@ def _nz_positions(sp: ca.Sparsity, lin: np.ndarray) -> np.ndarray:
     pos = np.searchsorted(keys, lin)
     assert np.all(keys[pos] == lin)
     return pos
-
-
-def _split_back(ys, zp, z, integers_are_variables):
-    if integers_are_variables:
-        return ys[:zp.size1()], ys[zp.size1():]
-    zp_s = ca.vertcat(ys[0], zp[1:])
-    z_s = ca.vertcat(ys[1], ys[2], ys[3], z[3:])
-    return zp_s, z_s
-
-
-def _stage_y_mx(Zp, Z, integers_are_variables):
-    if integers_are_variables:
-        return ca.vertcat(Zp, Z)
-    return ca.vertcat(Zp[0, :], Z[0, :], Z[1, :], Z[2, :])

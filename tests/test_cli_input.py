@@ -1,0 +1,208 @@
+"""The CLI contract on bad input: one line, exit code 2, no traceback, no output written."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from phev_ocp.cli import main
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _run(capsys, argv):
+    rc = main(argv)
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+def _one_line_error(rc, err, *needles):
+    assert rc == 2, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("phev-ocp: error:"), err
+    assert "Traceback" not in err
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+
+
+EVAL_BASE = "soc=0.3,gear=8,gear_prev=8,engine_on=1,engine_on_prev=1,tau_eR_nm=300,speed_kmh=35"
+
+
+@pytest.mark.parametrize("bad, field", [
+    ("tau_eR_nm=nan", "tau_eR_nm"), ("speed_kmh=nan", "speed_kmh"), ("speed_kmh=inf", "speed_kmh"),
+    ("gear=1.5", "gear"), ("gear=nan", "gear"), ("gear=inf", "gear"), ("gear=13", "gear"), ("gear_prev=0", "gear_prev"),
+    ("engine_on=7", "engine_on"), ("engine_on_prev=-1", "engine_on_prev"), ("soc=1.2", "soc"),
+    ("speed_kmh=-5", "speed_kmh"), ("tau_eR_nm=1,tau_eR_nm=2", "tau_eR_nm"), ("nope=1", "nope"), ("gear", "gear"),
+])
+def test_eval_rejects_bad_points(capsys, bad, field):
+    rc, _, err = _run(capsys, ["inspect", "ext-bwd", "--eval", bad])
+    _one_line_error(rc, err, "--eval", field)
+
+
+def test_eval_of_a_good_point_is_feasible(capsys):
+    rc, out, _ = _run(capsys, ["inspect", "bwd", "--eval", EVAL_BASE])
+    assert rc == 0 and "fuel_kg" in out
+
+
+@pytest.mark.parametrize("jobs", ["0", "-1"])
+def test_sweep_jobs_must_be_positive(capsys, tmp_path, jobs):
+    rc, _, err = _run(capsys, ["solve", "manhattan_bwd", "--out", str(tmp_path / "o"), "--soc-final",
+                               "0.29:0.30:0.01", "--jobs", jobs])
+    _one_line_error(rc, err, "--jobs")
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_huge_sweep_is_refused_before_anything_is_allocated(capsys, tmp_path):
+    rc, _, err = _run(capsys, ["solve", "manhattan_bwd", "--out", str(tmp_path / "o"), "--soc-final",
+                               "0.01:0.99:1e-9"])
+    _one_line_error(rc, err, "--soc-final", "at most")
+
+
+@pytest.mark.parametrize("make", ["file", "devnull", "under_file", "proc"])
+def test_out_is_checked_before_any_work(capsys, tmp_path, make):
+    f = tmp_path / "a_file"
+    f.write_text("keep me")
+    out = {"file": str(f), "devnull": "/dev/null", "under_file": str(f / "sub"), "proc": "/proc/x"}[make]
+    rc, _, err = _run(capsys, ["solve", "manhattan_bwd", "--out", out, "--set", "horizon_steps=5"])
+    _one_line_error(rc, err, "--out")
+    assert f.read_text() == "keep me"
+
+
+def test_inspect_outputs_are_checked_and_codegen_writes_only_into_its_folder(capsys, tmp_path, monkeypatch):
+    f = tmp_path / "a_file"
+    f.write_text("x")
+    rc, _, err = _run(capsys, ["inspect", "bwd", "--codegen", str(f)])
+    _one_line_error(rc, err, "--codegen")
+    rc, _, err = _run(capsys, ["inspect", "bwd", "--jacobian", str(f / "j.png")])
+    _one_line_error(rc, err, "--jacobian")
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    (cwd / "step_bwd.c").write_text("a user's own file")
+    monkeypatch.chdir(cwd)
+    rc, _, _ = _run(capsys, ["inspect", "bwd", "--codegen", str(tmp_path / "c_out")])
+    assert rc == 0
+    assert (cwd / "step_bwd.c").read_text() == "a user's own file"
+    assert sorted(os.listdir(cwd)) == ["step_bwd.c"]
+    assert sorted(p.name for p in (tmp_path / "c_out").iterdir()) == ["step_bwd.c", "step_bwd.h"]
+
+
+def test_a_second_run_replaces_the_folder_whole(capsys, tmp_path):
+    out = tmp_path / "run"
+    assert main(["--quiet", "solve", "manhattan_bwd", "--out", str(out), "--set", "solver=dp_fast",
+                 "--set", "horizon_steps=30"]) == 0
+    (out / "stale.png").write_text("from an older run")
+    assert main(["--quiet", "solve", "manhattan_bwd", "--out", str(out), "--set", "solver=dp_fast",
+                 "--set", "horizon_steps=20", "--no-plots"]) == 0
+    capsys.readouterr()
+    assert sorted(p.name for p in out.iterdir()) == ["result.json", "trajectory.csv"]
+    assert json.loads((out / "result.json").read_text())["n_steps"] == 20
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+@pytest.mark.parametrize("base", ["param_overrides:\n", "param_overrides: []\n"])
+def test_set_param_override_on_an_empty_or_list_section(capsys, tmp_path, base):
+    prob = tmp_path / "p.yaml"
+    prob.write_text("cycle: manhattan\nmodel: bwd\nsoc_initial: 0.3\nsoc_final: 0.3\nsolver: dp_fast\n"
+                    "horizon_steps: 10\n" + base)
+    rc, _, err = _run(capsys, ["--quiet", "solve", str(prob), "--out", str(tmp_path / "o"), "--no-plots",
+                               "--set", "param_overrides.vehicle.mass_kg=13000"])
+    if base.strip().endswith("[]"):
+        _one_line_error(rc, err, "param_overrides")
+    else:
+        assert rc == 0, err
+
+
+def test_an_override_error_names_the_set_flag(capsys, tmp_path):
+    rc, _, err = _run(capsys, ["solve", "manhattan_bwd", "--out", str(tmp_path / "o"),
+                               "--set", "param_overrides.vehicle.mass_kg=-5"])
+    _one_line_error(rc, err, "--set param_overrides.vehicle.mass_kg", "mass_kg")
+
+
+def test_a_relative_cycle_path_is_resolved_against_the_problem_file_only(capsys, tmp_path, monkeypatch):
+    sub = tmp_path / "probs"
+    sub.mkdir()
+    prob = sub / "p.yaml"
+    prob.write_text("cycle: my_cycle.csv\nmodel: bwd\nsoc_initial: 0.3\nsoc_final: 0.3\nsolver: dp_fast\n")
+    # a file of that name in the current folder must not be picked up
+    (tmp_path / "my_cycle.csv").write_text((ROOT / "cycles" / "manhattan.csv").read_text())
+    monkeypatch.chdir(tmp_path)
+    rc, _, err = _run(capsys, ["solve", str(prob), "--out", str(tmp_path / "o")])
+    _one_line_error(rc, err, str(prob), "cycle", "my_cycle.csv")
+
+
+def test_an_implausible_parameter_warns_with_its_range(capsys, tmp_path):
+    with pytest.warns(UserWarning, match=r"vehicle.mass_kg = 1e\+07 is outside the plausible range 500 .. 60000"):
+        rc, _, err = _run(capsys, ["--quiet", "solve", "manhattan_bwd", "--out", str(tmp_path / "o"), "--no-plots",
+                                   "--set", "solver=dp_fast", "--set", "horizon_steps=5",
+                                   "--set", "param_overrides.vehicle.mass_kg=1e7"])
+    assert "Traceback" not in err
+
+
+def test_a_warning_is_printed_as_one_line():
+    from phev_ocp.cli import _one_line_warning
+
+    assert _one_line_warning(UserWarning("x is odd"), UserWarning, "f.py", 3) == "phev-ocp: warning: x is odd\n"
+
+
+
+_EVAL_KEYS = ["soc", "engine_on_prev", "gear_prev", "tau_eR_nm", "engine_on", "gear", "speed_kmh", "accel_mps2",
+              "grade_pct", "bogus"]
+_VALUES = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-20, 20),
+                    st.sampled_from(["", "x", "1e400", "--", "0x1"]))
+
+
+@given(st.lists(st.tuples(st.sampled_from(_EVAL_KEYS), _VALUES), min_size=1, max_size=5))
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+def test_any_eval_string_is_ok_or_one_line_exit_2(capsys, pairs):
+    text = ",".join(f"{k}={v}" for k, v in pairs)
+    rc, _, err = _run(capsys, ["inspect", "bwd", "--eval", text])
+    assert rc in (0, 2)
+    assert "Traceback" not in err
+    if rc == 2:
+        _one_line_error(rc, err)
+
+
+def test_a_dp_grid_too_large_for_memory_is_refused_with_its_size(capsys, tmp_path):
+    rc, _, err = _run(capsys, ["solve", "hdudds_ext_bwd", "--out", str(tmp_path / "o"), "--set", "horizon_steps=10",
+                               "--set", "solver.soc_levels=1e8"])
+    _one_line_error(rc, err, "soc_levels", "GB needed")
+    assert not (tmp_path / "o").exists()
+
+
+def _fast_cycle(tmp_path):
+    f = tmp_path / "fast.csv"
+    f.write_text("time_s,speed_kmh\n" + "".join(f"{t},{min(500.0, 25.0 * t)}\n" for t in range(41)))
+    return f
+
+
+def test_a_cycle_the_bus_cannot_drive_is_infeasible_naming_the_worst_step(capsys, tmp_path):
+    rc, out, err = _run(capsys, ["--quiet", "simulate", "--strategy", "rb-ecms", "--model", "bwd", "--cycle",
+                                 str(_fast_cycle(tmp_path)), "--out", str(tmp_path / "o"), "--no-plots",
+                                 "--set", "fuel_correction=false"])
+    assert rc == 1 and "Traceback" not in err
+    d = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert d["status"] == "infeasible"
+    assert "cannot drive this cycle" in d["message"] and "at step" in d["message"]
+    assert d["speed_deficit_kmh"] > 100
+
+
+def test_saturation_within_the_tolerance_stays_ok(capsys, tmp_path):
+    rc, _, err = _run(capsys, ["--quiet", "simulate", "--strategy", "rb-ecms", "--model", "bwd", "--cycle",
+                               str(_fast_cycle(tmp_path)), "--out", str(tmp_path / "o"), "--no-plots",
+                               "--set", "fuel_correction=false", "--set", "max_speed_deficit_kmh=1000"])
+    d = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert "cannot drive" not in d["message"]
+    assert d["n_saturated_steps"] > 0
+
+
+def test_a_far_too_heavy_bus_does_not_drive_the_cycle(capsys, tmp_path):
+    with pytest.warns(UserWarning, match="plausible range"):
+        rc, _, _ = _run(capsys, ["--quiet", "solve", "manhattan_bwd", "--out", str(tmp_path / "o"), "--no-plots",
+                                 "--set", "solver=dp_fast", "--set", "horizon_steps=60",
+                                 "--set", "param_overrides.vehicle.mass_kg=1e9"])
+    d = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert rc == 1 and d["status"] != "ok"
