@@ -206,3 +206,43 @@ def test_a_far_too_heavy_bus_does_not_drive_the_cycle(capsys, tmp_path):
                                  "--set", "param_overrides.vehicle.mass_kg=1e9"])
     d = json.loads((tmp_path / "o" / "result.json").read_text())
     assert rc == 1 and d["status"] != "ok"
+
+
+_GOOD = {"cycle": "manhattan", "model": "bwd", "soc_initial": 0.3, "soc_final": 0.3, "solver": "dp_fast",
+         "horizon_steps": 8}
+_KEYS = sorted(_GOOD) + ["time_step_s", "engine_on_initial", "gear_initial", "param_overrides", "bogus",
+                         "max_speed_deficit_kmh"]
+_ANY = st.one_of(st.none(), st.booleans(), st.integers(-3, 40), st.floats(allow_nan=True, allow_infinity=True),
+                 st.text(max_size=6), st.lists(st.integers(), max_size=2),
+                 st.dictionaries(st.sampled_from(["vehicle.mass_kg", "x", "battery.aux_power_w"]),
+                                 st.one_of(st.floats(-1e3, 1e5), st.text(max_size=3)), max_size=2))
+
+
+@given(st.dictionaries(st.sampled_from(_KEYS), _ANY, min_size=1, max_size=3), st.booleans())
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+def test_any_broken_problem_keeps_the_contract(capsys, tmp_path_factory, changes, drop):
+    """Random values for random keys of a good problem: exit 0, 1 or 2, never a traceback, and
+    the output folder is absent (bad input) or complete."""
+    import warnings
+
+    import yaml
+
+    tmp = tmp_path_factory.mktemp("prob")
+    data = dict(_GOOD)
+    for k, v in changes.items():
+        if drop and k in data:
+            del data[k]
+        else:
+            data[k] = v
+    prob = tmp / "p.yaml"
+    prob.write_text(yaml.safe_dump(data))
+    out = tmp / "out"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rc, _, err = _run(capsys, ["--quiet", "solve", str(prob), "--out", str(out), "--no-plots"])
+    assert rc in (0, 1, 2) and "Traceback" not in err
+    if rc == 2:
+        _one_line_error(rc, err)
+        assert not out.exists()
+    else:
+        assert sorted(p.name for p in out.iterdir()) in (["result.json"], ["result.json", "trajectory.csv"])

@@ -4,25 +4,22 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import builtin_cycle_head
 
+from phev_ocp.closed_loop import simulate, simulate_strategy
 from phev_ocp.controllers.base import Action, Preview
 from phev_ocp.controllers.ecms import RbEcms, RbEcmsExt
-from phev_ocp.cycles import BUILTIN_CYCLES, load_cycle
 from phev_ocp.errors import InputError
 from phev_ocp.models import build_model
 from phev_ocp.models.inputs import external_inputs
 from phev_ocp.plants.backward import BackwardPlant
 from phev_ocp.plants.base import State
 from phev_ocp.results import TRAJECTORY_COLUMNS, controls_matrix, result_from_controls
-from phev_ocp.closed_loop import simulate, simulate_strategy
 
 
 @pytest.fixture(scope="module")
 def cycle(tmp_path_factory):
-    lines = BUILTIN_CYCLES["manhattan"].read_text().splitlines()
-    path = tmp_path_factory.mktemp("cyc") / "manhattan_300s.csv"
-    path.write_text("\n".join(lines[:302]) + "\n")
-    return load_cycle(path)
+    return builtin_cycle_head(tmp_path_factory, "manhattan", 300)
 
 
 class Recorder:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import builtin_cycle_head
 
-from phev_ocp.cycles import BUILTIN_CYCLES, load_cycle
 from phev_ocp.errors import InputError
 from phev_ocp.models import build_model
 from phev_ocp.models.inputs import external_inputs
@@ -16,10 +16,7 @@ from phev_ocp.plants.base import REPORTED_NAMES, Action, Plant, PlantLog, State
 
 @pytest.fixture(scope="module")
 def short_cycle(tmp_path_factory):
-    lines = BUILTIN_CYCLES["manhattan"].read_text().splitlines()
-    path = tmp_path_factory.mktemp("cyc") / "manhattan_120s.csv"
-    path.write_text("\n".join(lines[:122]) + "\n")
-    return load_cycle(path)
+    return builtin_cycle_head(tmp_path_factory, "manhattan", 120)
 
 
 @pytest.fixture(scope="module", params=["bwd", "ext-bwd"])

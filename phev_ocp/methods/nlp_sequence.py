@@ -37,7 +37,8 @@ import numpy as np
 
 from ..codegen import ColumnEvaluator
 from ..results import controls_matrix, rollout
-from .dp import COLUMN_OUTPUTS, battery_columns, battery_feasible, tabulation_evaluator
+from ..models.modes import torque_fractions
+from .dp import COLUMN_OUTPUTS, battery_columns, battery_feasible, compiled_screen, tabulation_evaluator
 
 #: Cost [kg] added per violated bound of a candidate: larger than any cycle's fuel, so the
 #: Viterbi minimises the number of violations first and fuel second.
@@ -335,15 +336,12 @@ def transition_table(model, inputs, soc_traj, n: int, *, allowed=None, x0=None,
     def rows(a):  # the evaluator takes one point per row
         return np.ascontiguousarray(a.T)
 
-    # cheap pass: speed windows and full-load torque per (step, mode), no transient (the
-    # previous mode is the mode)
+    # cheap pass: the one mode screen (speed windows and full-load torque per (step, mode), no
+    # transient), rows in mode order
     t0 = time.perf_counter()
-    e_c, g_c = enc.mode_parts(np.repeat(np.arange(S), n))
-    k_c = np.tile(np.arange(n), S)
-    X, U = rows(enc.x(soc_traj[k_c], e_c, g_c)), rows(enc.u(0.0, e_c, g_c))
-    nspeed, tmax = ev(X, U, vv[k_c], model.default_p(), outputs=("n_speed_violated", "engine_torque_max_nm"))
-    speed_ok = (nspeed == 0).reshape(S, n)
-    tmax = np.maximum(tmax.reshape(S, n), 0.0)
+    screen = compiled_screen(model, inputs.v[:, :n], ev)
+    speed_ok = screen.speed_ok.reshape(S, n).copy()
+    tmax = np.vstack([np.zeros((G, n)), np.maximum(screen.engine_max_torque_nm, 0.0)])
     speed_ok[G:] &= tmax[G:] > 0.0
     ok_mask = allowed.reshape(S, n)
     empty = ~ok_mask.any(axis=0)
@@ -357,7 +355,7 @@ def transition_table(model, inputs, soc_traj, n: int, *, allowed=None, x0=None,
 
     # groups (k, prev, cur): prev = the candidates of step k-1 (x0's mode at k = 0)
     init = _init_mode(model, x0)
-    lv = np.linspace(0.0, 1.0, n_tau)
+    lv = torque_fractions(n_tau)
     gk, gp, gc = [], [], []
     for k in range(n):
         cur = np.flatnonzero(cand[:, k])

@@ -117,15 +117,21 @@ def rollout(model, inputs, x0, U, p=None) -> dict[str, np.ndarray]:
     return out
 
 
-def _flat_step(model) -> tuple[ca.Function, dict[str, slice]]:
-    """``step`` with its outputs stacked in one column (one conversion per call instead of one
-    per output), and the rows of every output in it."""
-    step = model.step
+def _mx_step(model):
+    """MX symbols ``x, u, v, p`` and ``step``'s named outputs at them (one call node, which a
+    ``mapaccum`` or a stacked-output wrapper keeps as one call)."""
     x = ca.MX.sym("x", model.nx)
     u = ca.MX.sym("u", model.nu)
     v = ca.MX.sym("v", len(model.signature.v))
     p = ca.MX.sym("p", len(model.signature.p))
-    res = step(x=x, u=u, v=v, p=p)
+    return x, u, v, p, model.step(x=x, u=u, v=v, p=p)
+
+
+def _flat_step(model) -> tuple[ca.Function, dict[str, slice]]:
+    """``step`` with its outputs stacked in one column (one conversion per call instead of one
+    per output), and the rows of every output in it."""
+    step = model.step
+    x, u, v, p, res = _mx_step(model)
     rows, start = {}, 0
     for i, name in enumerate(step.name_out()):
         rows[name] = slice(start, start + step.size1_out(i))
@@ -135,12 +141,7 @@ def _flat_step(model) -> tuple[ca.Function, dict[str, slice]]:
 
 
 def _accumulator(model) -> ca.Function:
-    step = model.step
-    x = ca.MX.sym("x", model.nx)
-    u = ca.MX.sym("u", model.nu)
-    v = ca.MX.sym("v", len(model.signature.v))
-    p = ca.MX.sym("p", len(model.signature.p))
-    res = step(x=x, u=u, v=v, p=p)
+    x, u, v, p, res = _mx_step(model)
     names = [n for n in model.step.name_out() if n != "x_next"]
     return ca.Function("acc", [x, u, v, p], [res["x_next"]] + [res[n] for n in names],
                        ["x0", "u", "v", "p"], ["x_next_acc"] + names)

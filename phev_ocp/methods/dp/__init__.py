@@ -23,10 +23,10 @@ solver
 from .options import DEFAULTS, OPTION_HELP, DPOptions, parse_options
 from .solver import DPSolver
 from .tabulate import (COLUMN_OUTPUTS, BatteryTable, Tabulation, battery_columns, battery_feasible,
-                       build_battery_table, check_structure, tabulate_steps, tabulation_evaluator,
-                       tabulation_function)
+                       build_battery_table, check_structure, compiled_screen, tabulate_steps,
+                       tabulation_evaluator, tabulation_function)
 from .value import ValueFunction
 
 __all__ = ["DEFAULTS", "OPTION_HELP", "DPOptions", "parse_options", "DPSolver", "COLUMN_OUTPUTS",
            "BatteryTable", "Tabulation", "battery_columns", "battery_feasible", "build_battery_table",
-           "check_structure", "tabulate_steps", "tabulation_evaluator", "tabulation_function", "ValueFunction"]
+           "check_structure", "compiled_screen", "tabulate_steps", "tabulation_evaluator", "tabulation_function", "ValueFunction"]

@@ -18,7 +18,7 @@ import casadi as ca
 import numpy as np
 
 from ...codegen import ColumnEvaluator
-from ...models.modes import MARGIN_TOL, SPEED_MARGINS, Candidates, candidates, screen_modes
+from ...models.modes import MARGIN_TOL, Candidates, candidates, screen_modes
 from ...models.powertrain import BATTERY_MARGIN_NAMES
 from ...models.signature import MARGIN_NAMES
 from ...progress import progress
@@ -38,10 +38,8 @@ def tabulation_function(model) -> ca.Function:
     """SX Function ``dp_tab(x, u, v, p)`` of what the DP needs per column (cached on the model).
 
     Outputs: ``fuel_kg``, ``p_batt_w``, ``n_violated`` (the number of violated margins outside
-    ``BATTERY_MARGIN_NAMES``), ``margins`` (all of them, for the mode screen), and for the NLP's
-    integer recovery (:mod:`phev_ocp.methods.nlp_sequence`) ``n_speed_violated`` (violated
-    ``SPEED_MARGINS``) and ``engine_torque_max_nm`` (that margin).  Outputs a call does not ask
-    for are not stored (:class:`~phev_ocp.codegen.ColumnEvaluator`).
+    ``BATTERY_MARGIN_NAMES``) and ``margins`` (all of them, for the mode screen).  Outputs a call
+    does not ask for are not stored (:class:`~phev_ocp.codegen.ColumnEvaluator`).
     """
     def build():
         x, u, v, p, r = model.symbolic_step()
@@ -51,9 +49,7 @@ def tabulation_function(model) -> ca.Function:
             return sum(ca.if_else(mg[MARGIN_NAMES.index(n)] < -MARGIN_TOL, 1, 0) for n in names)
 
         nviol = n_below([n for n in MARGIN_NAMES if n not in BATTERY_MARGIN_NAMES])
-        outs = {"fuel_kg": r["fuel_kg"], "p_batt_w": r["p_batt_w"], "n_violated": nviol, "margins": ca.densify(mg),
-                "n_speed_violated": n_below(SPEED_MARGINS),
-                "engine_torque_max_nm": mg[MARGIN_NAMES.index("engine_torque_max_nm")]}
+        outs = {"fuel_kg": r["fuel_kg"], "p_batt_w": r["p_batt_w"], "n_violated": nviol, "margins": ca.densify(mg)}
         return ca.Function("dp_tab", [x, u, v, p], list(outs.values()), ["x", "u", "v", "p"], list(outs))
 
     return model.memo(("dp_tabulation_function",), build)
@@ -201,6 +197,17 @@ class Tabulation:
         return int(self.fuel.size)
 
 
+def compiled_screen(model, v: np.ndarray, ev: ColumnEvaluator, soc: float | None = None):
+    """:func:`phev_ocp.models.modes.screen_modes` of ``v`` on the compiled evaluation ``ev``
+    (:func:`tabulation_evaluator`): the one mode screen, at the speed of generated C."""
+    p = model.default_p()
+
+    def evaluate(X, U, V):
+        return {"margins": ev(X.T, U.T, V.T, p, outputs=("margins",))[0].T}
+
+    return screen_modes(model, v, soc=soc, evaluate=evaluate)
+
+
 def tabulate_steps(problem, options: DPOptions, ev: ColumnEvaluator, d0: int,
                    p_env: tuple[float, float]) -> Tabulation:
     """Candidates, reachable previous discrete states and the SoC-independent outputs of every
@@ -220,11 +227,7 @@ def tabulate_steps(problem, options: DPOptions, ev: ColumnEvaluator, d0: int,
     model, inputs = problem.model, problem.inputs
     soc_ref = float(problem.soc_final)  # any value: the tabulated outputs do not depend on SoC
     p = model.default_p()
-
-    def screen_eval(X, U, V):
-        return {"margins": ev(X.T, U.T, V.T, p, outputs=("margins",))[0].T}
-
-    screen = screen_modes(model, inputs.v, soc=soc_ref, evaluate=screen_eval)
+    screen = compiled_screen(model, inputs.v, ev, soc=soc_ref)
     steps: list[_Step] = []
     prev = np.array([d0], dtype=np.int64)
     for k in range(inputs.n_steps):
