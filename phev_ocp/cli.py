@@ -265,19 +265,23 @@ def cmd_solve(args) -> int:
     problem = load_problem(args.problem, sets)  # validated before any work or output, loaded once
     if targets:
         import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
 
-        rows = []
+        from .progress import progress
 
         # spawn, not fork: a forked child inherits the parent's OpenMP / numba thread pools
         # with their locks held and can hang forever
-        with ProcessPoolExecutor(max_workers=args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futs = [pool.submit(_solve_one, args.problem, sets, s, str(out / f"soc_final_{s:.4f}"),
-                                True, not args.no_plots) for s in targets]
-            from .progress import progress
-
-            for f in progress(futs, desc="soc_final sweep"):
-                rows.append(f.result())
+        pool = multiprocessing.get_context("spawn").Pool(args.jobs)
+        try:
+            jobs = [pool.apply_async(_solve_one, (args.problem, sets, s, str(out / f"soc_final_{s:.4f}"),
+                                                  True, not args.no_plots)) for s in targets]
+            rows = [j.get() for j in progress(jobs, desc="soc_final sweep")]
+        except BaseException:
+            # Ctrl-C (or a failed run): stop the workers now, with what they have queued
+            pool.terminate()
+            raise
+        finally:
+            pool.close()
+            pool.join()
         from .fileio import atomic_write_text
 
         out.mkdir(parents=True, exist_ok=True)

@@ -246,3 +246,31 @@ def test_any_broken_problem_keeps_the_contract(capsys, tmp_path_factory, changes
         assert not out.exists()
     else:
         assert sorted(p.name for p in out.iterdir()) in (["result.json"], ["result.json", "trajectory.csv"])
+
+
+def test_ctrl_c_stops_a_sweep_and_cancels_the_pending_runs(tmp_path):
+    """SIGINT to the process group (what a terminal's Ctrl-C sends): exit code 130, at once."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "sweep"
+    proc = subprocess.Popen([sys.executable, "-m", "phev_ocp.cli", "--quiet", "solve", "hdudds_ext_bwd", "--out",
+                             str(out), "--soc-final", "0.25:0.35:0.005", "--jobs", "2", "--no-plots"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, cwd=ROOT)
+    time.sleep(6.0)
+    t0 = time.perf_counter()
+    os.killpg(proc.pid, signal.SIGINT)
+    try:
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    stopped_s = time.perf_counter() - t0
+    assert proc.returncode == 130, err.decode()[-2000:]
+    assert b"Traceback" not in err
+    assert stopped_s < 10.0
+    # the 21 targets were not all solved
+    done = [p for p in out.iterdir()] if out.exists() else []
+    assert len(done) < 21 and not (out / "sweep.json").exists()
