@@ -102,9 +102,9 @@ def load_problem(problem, sets: Mapping[str, Any] | None = None, **overrides):
         return prob
     if not isinstance(problem, (str, Path)):
         raise InputError("solve()", "problem", problem, "a problem name, a YAML path, a mapping or a Problem")
-    if any(k in merged and k not in (sets or {}) for k in overrides):
-        return _load(problem, merged, sets_label="keyword")
-    return _load(problem, merged)
+    # an error names a keyword argument as such, a CLI-style key as --set
+    labels = {k: ("--set" if k in (sets or {}) else "keyword") for k in merged}
+    return _load(problem, merged, sets_label=labels)
 
 
 def solve(problem, sets: Mapping[str, Any] | None = None, *, quiet: bool | None = None, **overrides):

@@ -206,6 +206,8 @@ def build_problem(data: Mapping[str, Any], source: str | Path = "<problem>",
     if not isinstance(overrides, Mapping):
         raise InputError(src, "param_overrides", overrides, "a mapping group.key: value")
     ppath = data.get("params")
+    if ppath is not None and not isinstance(ppath, str):
+        raise InputError(where("params"), "params", ppath, PROBLEM_KEYS["params"])
     params = load_params(base_dir / ppath if ppath else None, overrides=overrides,
                          overrides_source={k: origins.get(f"param_overrides.{k}", src) for k in overrides})
     key = (model_name, str(ppath), tuple(sorted((str(k), str(v)) for k, v in overrides.items())), dt)
@@ -247,11 +249,17 @@ def build_problem(data: Mapping[str, Any], source: str | Path = "<problem>",
                    engine_on_initial=int(en0), gear_initial=int(g0), raw=dict(data))
 
 
+def _label(labels: str | Mapping[str, str], key: str) -> str:
+    return labels if isinstance(labels, str) else labels.get(key, "--set")
+
+
 def load_problem(path: str | Path, sets: Mapping[str, Any] | None = None,
-                 models_cache: dict | None = None, sets_label: str = "--set") -> Problem:
+                 models_cache: dict | None = None, sets_label: str | Mapping[str, str] = "--set") -> Problem:
     """Load ``problems/*.yaml`` (or a path), apply ``--set`` overrides, and build it.
 
-    ``sets`` keys are problem keys, or ``solver.OPTION`` for preset options.
+    ``sets`` keys are problem keys, ``param_overrides.GROUP.KEY``, or ``solver.OPTION`` for preset
+    options.  ``sets_label`` is what error messages call where a value came from (``--set``), or
+    that per key.
     """
     p = Path(path)
     # a bare name, or a path relative to the project (README examples work from any folder)
@@ -269,13 +277,13 @@ def load_problem(path: str | Path, sets: Mapping[str, Any] | None = None,
             if base is not None and not isinstance(base, Mapping):
                 raise InputError(p, "param_overrides", base, "a mapping group.key: value")
             data["param_overrides"] = {**(base or {}), k.split(".", 1)[1]: v}
-            origins[k] = f"{sets_label} {k}"
+            origins[k] = f"{_label(sets_label, k)} {k}"
         else:
             if k not in PROBLEM_KEYS:
                 raise InputError("--set", k, v, "a problem key (" + ", ".join(PROBLEM_KEYS) +
                                  ") or solver.OPTION")
             data[k] = v
-            origins[k] = f"{sets_label} {k}"
+            origins[k] = f"{_label(sets_label, k)} {k}"
     prob = build_problem(data, p, p.parent, models_cache, origins)
     if solver_sets:
         prob = replace(prob, solver=prob.solver.with_options(solver_sets))

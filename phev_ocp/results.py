@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from .fileio import atomic_write, atomic_write_text, staged_dir  # noqa: F401  (atomic_write: studies)
+from .fileio import atomic_write_text, staged_dir
 from .plants.backward import BackwardPlant, rollout  # noqa: F401  (rollout: methods re-simulate through it)
 from .plants.base import PlantLog
 

@@ -129,7 +129,7 @@ def test_outputs_are_world_readable_and_no_temp_files_left(tmp_path):
     import os
     import stat
 
-    from phev_ocp.results import atomic_write_text
+    from phev_ocp.fileio import atomic_write_text
 
     old = os.umask(0o022)
     try:

@@ -210,7 +210,7 @@ def test_a_far_too_heavy_bus_does_not_drive_the_cycle(capsys, tmp_path):
 
 _GOOD = {"cycle": "manhattan", "model": "bwd", "soc_initial": 0.3, "soc_final": 0.3, "solver": "dp_fast",
          "horizon_steps": 8}
-_KEYS = sorted(_GOOD) + ["time_step_s", "engine_on_initial", "gear_initial", "param_overrides", "bogus",
+_KEYS = sorted(_GOOD) + ["time_step_s", "engine_on_initial", "gear_initial", "param_overrides", "bogus", "params",
                          "max_speed_deficit_kmh"]
 _ANY = st.one_of(st.none(), st.booleans(), st.integers(-3, 40), st.floats(allow_nan=True, allow_infinity=True),
                  st.text(max_size=6), st.lists(st.integers(), max_size=2),

@@ -6,9 +6,9 @@ import time
 from pathlib import Path
 
 from ..errors import project_root
+from ..fileio import atomic_write_text
 from ..progress import note
 from ..registry import BENCH, REPRODUCE
-from ..results import atomic_write_text
 
 CYCLES = ("hdudds", "manhattan", "orange_county")
 MODELS = (("ext-bwd", "ext_bwd"), ("bwd", "bwd"))

@@ -31,7 +31,7 @@ def reproduce_table2(args) -> int:
     from ..errors import project_root
     from ..problem import load_problem, problems_dir, solve
     from ..progress import note
-    from ..results import atomic_write_text
+    from ..fileio import atomic_write_text
 
     preset = "dp_fast" if getattr(args, "fast", False) else "dp_paper"
     out = Path(getattr(args, "out", None) or project_root() / "docs" / "results")
