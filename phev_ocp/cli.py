@@ -243,6 +243,12 @@ def _soc_sweep(spec: str) -> list[float]:
     return [round(a + i * c, 10) for i in range(n)]
 
 
+def _ignore_sigint() -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _solve_one(problem_path: str, sets: dict, soc_final, out_dir: str, quiet: bool, plots: bool):
     from .api import solve
 
@@ -270,7 +276,8 @@ def cmd_solve(args) -> int:
 
         # spawn, not fork: a forked child inherits the parent's OpenMP / numba thread pools
         # with their locks held and can hang forever
-        pool = multiprocessing.get_context("spawn").Pool(args.jobs)
+        # the workers ignore Ctrl-C: the parent alone handles it, by terminating them
+        pool = multiprocessing.get_context("spawn").Pool(args.jobs, initializer=_ignore_sigint)
         try:
             jobs = [pool.apply_async(_solve_one, (args.problem, sets, s, str(out / f"soc_final_{s:.4f}"),
                                                   True, not args.no_plots)) for s in targets]
