@@ -92,7 +92,10 @@ def load_problem(problem, sets: Mapping[str, Any] | None = None, **overrides):
         data.update(plain)
         for k, v in merged.items():
             if k.startswith("param_overrides."):
-                data["param_overrides"] = {**(data.get("param_overrides") or {}), k.split(".", 1)[1]: v}
+                base = data.get("param_overrides") or {}
+                if not isinstance(base, Mapping):
+                    raise InputError("<problem mapping>", "param_overrides", base, "a mapping group.key: value")
+                data["param_overrides"] = {**base, k.split(".", 1)[1]: v}
         prob = build_problem(data, "<problem mapping>")
         solver_sets = {k.split(".", 1)[1]: v for k, v in merged.items() if k.startswith("solver.")}
         if solver_sets:
