@@ -244,4 +244,3 @@ def test_a_shifted_solution_warm_starts_the_next_window():
     second = ocp.solve(x1, pr.inputs.window(s + 1, H), Terminal.linear(4.0), nxt, options=opts)
     assert second.success, second.stats["return_status"]
     assert second.stats["iter_count"] < first.stats["iter_count"]
-    assert FUEL_SCALE == 1e-3

@@ -375,13 +375,13 @@ class RoundedNLP(_NLPBase):
         m, inp, n, x0, table, d, meta = self._solve_relaxed(problem)
         relaxed_ok = meta["success"]
         meta = {"relaxed": meta}
-        res2 = self._costate_rounding(problem, x0, d, relaxed_ok, meta)
+        res2 = self._costate_rounding(problem, x0, d, relaxed_ok, meta, table.screen)
         if not relaxed_ok and res2.status == "ok":
             res2.message = ("relaxed stage did not converge (" + meta["relaxed"]["return_status"] +
                             "); rounded from its last iterate")
         return res2
 
-    def _costate_rounding(self, problem, x0, d, relaxed_ok, meta) -> Result:
+    def _costate_rounding(self, problem, x0, d, relaxed_ok, meta, screen=None) -> Result:
         """Modes from the relaxation's costate: the exact transition-cost Viterbi of
         :mod:`.nlp_sequence`, with the price of charge scaled until SoC_f is bracketed."""
         m, inp = problem.model, problem.inputs
@@ -403,14 +403,14 @@ class RoundedNLP(_NLPBase):
         other = info.get("other")
         if other:
             candidates.append(({"sequence": "other"}, other["gear"], other["engine_on"], other["tau_eR_nm"]))
-        return self._first_feasible(problem, candidates[: self.options["max_rounding_attempts"]], meta)
+        return self._first_feasible(problem, candidates[: self.options["max_rounding_attempts"]], meta, screen)
 
-    def _first_feasible(self, problem, candidates, meta) -> Result:
+    def _first_feasible(self, problem, candidates, meta, screen=None) -> Result:
         """The fixed-integer NLP of each candidate (label, gear, en, tau guess) in turn, until one
         succeeds; the attempts are listed in the Result's metadata."""
         attempts = []
         for label, gear, en, tau in candidates:
-            res = self.resolve_fixed(problem, gear, en, tau, meta)
+            res = self.resolve_fixed(problem, gear, en, tau, meta, screen)
             attempts.append({**label, "status": res.status,
                              "return_status": res.metadata["fixed"]["return_status"]})
             if res.status == "ok":
@@ -418,8 +418,9 @@ class RoundedNLP(_NLPBase):
         res.metadata["rounding_attempts"] = attempts
         return res
 
-    def resolve_fixed(self, problem, gear, en, tau_guess, meta=None) -> Result:
-        """The NLP in tau_eR (and SoC, wheel brake) with gears and engine status fixed."""
+    def resolve_fixed(self, problem, gear, en, tau_guess, meta=None, screen=None) -> Result:
+        """The NLP in tau_eR (and SoC, wheel brake) with gears and engine status fixed.
+        ``screen``: the problem's mode screen, if the caller has it (the relaxation's)."""
         m, inp = problem.model, problem.inputs
         n, x0, v = inp.n_steps, problem.x0(), inp.v
         meta = dict(meta or {})
@@ -427,7 +428,7 @@ class RoundedNLP(_NLPBase):
         en = np.asarray(en, dtype=float)
         gear = np.asarray(gear, dtype=int)
         terminal = Terminal.exact(problem.soc_final)
-        screen = ocp.screen(x0, v)
+        screen = screen if screen is not None else ocp.screen(x0, v)
         _, tau_max = ocp.limits(x0, terminal, screen, fixed=(en, gear))["tau_eR_nm"]
         tau0 = np.where(en > 0.5, np.clip(tau_guess, 0.0, tau_max), 0.0)
         sim = rollout(m, inp, x0, controls_matrix(m, tau0, en, gear))
