@@ -397,6 +397,15 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--out", default=None, help="output folder (default: docs/results or out/bench)")
         s.add_argument("--fast", action="store_true", help="coarse grids (for a quick look)")
         s.set_defaults(func=cmd_registry)
+
+    from .registry import COMMANDS, load_commands
+
+    load_commands()
+    for name in COMMANDS.names():
+        cmd = COMMANDS.get(name)
+        s = sub.add_parser(name, parents=[quiet], help=cmd.help)
+        cmd.add_arguments(s)
+        s.set_defaults(func=cmd.run)
     return ap
 
 

@@ -63,6 +63,34 @@ CONTROLLERS: Registry = Registry("strategy")
 REPRODUCE: Registry = Registry("reproduce target")
 #: ``phev-ocp bench TARGET`` -> function(args) -> dict (JSON-able)
 BENCH: Registry = Registry("bench target")
+#: ``phev-ocp NAME ...`` sub-commands beyond the built-in ones -> a :class:`Command`
+COMMANDS: Registry = Registry("command")
+
+
+@runtime_checkable
+class Command(Protocol):
+    """A sub-command that a module of :mod:`phev_ocp.commands` adds to ``phev-ocp``.
+
+    The module must import quickly (the parser imports it on every start): heavy imports belong
+    inside ``run``.  ``run`` returns the exit code; bad input raises :class:`InputError`.
+    """
+
+    help: str
+
+    def add_arguments(self, parser) -> None: ...
+
+    def run(self, args) -> int: ...
+
+
+def load_commands() -> None:
+    """Import every module of :mod:`phev_ocp.commands` (each registers its sub-commands)."""
+    import importlib
+    import pkgutil
+
+    from . import commands
+
+    for mod in pkgutil.iter_modules(commands.__path__):
+        importlib.import_module(f"{commands.__name__}.{mod.name}")
 
 
 def load_plugins() -> None:
