@@ -101,22 +101,49 @@ class DeliveryCheck:
         soc = model.params.battery.soc_min_fraction if soc_reference is None else soc_reference
         gears = np.r_[np.arange(1, n + 1), np.arange(1, n + 1)]
         engine = np.r_[np.ones(n), np.zeros(n)]
-        self.X = np.column_stack([model.x_vector(soc, e, int(g)) for e, g in zip(engine, gears)])
-        self.U = np.column_stack([model.u_vector(0.0, e, int(g)) for e, g in zip(engine, gears)])
+        self.X = model.encoder.x(np.full(2 * n, soc), engine, gears)
+        self.U = model.encoder.u(np.zeros(2 * n), engine, gears)
         self.engine = engine.astype(bool)
         self.omega_factor = model.params.vehicle.final_drive_ratio * model.components.ratios[gears - 1]
-        self.f = model.batch(2 * n)
-        self.tmax = model.components.engine_max_torque.map(2 * n)
         self.rows = [MARGIN_NAMES.index(b) for b in DELIVERY_BOUNDS]
-        self.p = np.tile(model.default_p()[:, None], (1, 2 * n))
+        self.p = model.default_p()
+        self._tau_row = model.encoder.u_rows["tau_eR_nm"].start
+        self._margins = model.memo(("delivery_margins",), lambda: _delivery_evaluator(model, self.rows))
 
     def __call__(self, tau_w: float, omega_w: float, omega_w_prev: float) -> bool:
-        U = self.U.copy()
-        tmax = np.asarray(self.tmax(self.omega_factor * omega_w)).ravel()
-        U[0] = np.where(self.engine, tmax, 0.0)
-        V = np.tile(np.array([[tau_w], [omega_w], [omega_w_prev]]), (1, U.shape[1]))
-        m = np.asarray(self.f(x=self.X, u=U, v=V, p=self.p)["margins"])[self.rows]
-        return bool(np.any(np.all(m >= -1e-9, axis=0)))
+        return bool(self.many([tau_w], [omega_w], [omega_w_prev])[0])
+
+    def many(self, tau_w, omega_w, omega_w_prev, chunk: int = 8192) -> np.ndarray:
+        """:meth:`__call__` for many steps at once (batched, ``chunk`` steps per call)."""
+        tau_w, omega_w, omega_w_prev = (np.asarray(a, dtype=float).ravel() for a in (tau_w, omega_w, omega_w_prev))
+        n, c = tau_w.size, self.U.shape[1]
+        out = np.zeros(n, dtype=bool)
+        for s0 in range(0, n, chunk):
+            sl = slice(s0, min(s0 + chunk, n))
+            m = sl.stop - sl.start
+            w = np.repeat(omega_w[sl], c)
+            U = np.tile(self.U, (1, m))
+            tmax_f = self.model.memo(("engine_max_torque_map", m * c),
+                                     lambda: self.model.components.engine_max_torque.map(m * c))
+            tmax = np.asarray(tmax_f(np.tile(self.omega_factor, m) * w)).ravel()
+            U[self._tau_row] = np.where(np.tile(self.engine, m), tmax, 0.0)
+            V = np.column_stack([np.repeat(tau_w[sl], c), w, np.repeat(omega_w_prev[sl], c)])
+            (marg,) = self._margins((self.X.T, np.tile(np.arange(c), m)), U.T, V, self.p)
+            out[sl] = np.any(np.all(marg.reshape(m, c, -1) >= -1e-9, axis=2), axis=1)
+        return out
+
+
+def _delivery_evaluator(model: Model, rows: list[int]):
+    """The delivery bounds' margins of ``step`` alone, compiled (:class:`~phev_ocp.codegen.ColumnEvaluator`)."""
+    import casadi as ca
+
+    from ..codegen import ColumnEvaluator
+
+    x, u, v, p = (ca.SX.sym(n, k) for n, k in (("x", model.nx), ("u", model.nu), ("v", 3),
+                                                ("p", len(model.signature.p))))
+    margins = model.step(x=x, u=u, v=v, p=p)["margins"][rows]
+    return ColumnEvaluator(ca.Function(f"delivery_margins_{model.name.replace('-', '_')}", [x, u, v, p], [margins]),
+                           "inputs")
 
 
 # ------------------------------------------------------------------------------------------
@@ -203,14 +230,6 @@ def external_inputs(model: Model, cycle, soc_reference: float | None = None,
     road = comp.road_load
     deliverable = DeliveryCheck(model, soc_reference)
 
-    achieved = np.empty(n + 1)
-    achieved[0] = speed[0]
-    tau = np.empty(n)
-    demand = np.empty(n)
-    accel = np.empty(n)
-    m_add = np.zeros(n)
-    sat = np.zeros(n, dtype=bool)
-
     def torque(v0, a, k):
         vm = v0 + 0.5 * a * dt
         t0 = float(road(vm, a, grade[k], 0.0))
@@ -222,31 +241,65 @@ def external_inputs(model: Model, cycle, soc_reference: float | None = None,
     def ok(t, vm, v_prev):
         return t <= 0 or deliverable(t, vm / rw, v_prev / rw)
 
+    # Pass 1, in batches: every step as if the cycle's speed were achieved.  Only where that
+    # cannot be delivered does the achieved speed part from the cycle's; those stretches are
+    # walked step by step below, until the achieved speed is back on the cycle.
+    achieved = speed.copy()
+    accel = np.diff(speed) / dt
+    vm0 = speed[:-1] + 0.5 * accel * dt
+    m_add = np.zeros(n)
+    tau = np.zeros(n)
+    if n:
+        road_n = road.map(n)
+        tau = np.asarray(road_n(vm0, accel, grade, m_add)).ravel()
+        if use_m_add:
+            m_add = np.asarray(comp.m_add_kg(shift_map.lookup(vm0 / rw, tau)), dtype=float).ravel()
+            tau = np.asarray(road_n(vm0, accel, grade, m_add)).ravel()
+    demand = tau.copy()
+    v_prev0 = np.concatenate([vm0[:1], 0.5 * (speed[:-2] + speed[1:-1])]) if n else np.zeros(0)
+    positive = np.flatnonzero(tau > 0)
+    bad = positive[~deliverable.many(tau[positive], vm0[positive] / rw, v_prev0[positive] / rw)]
+    sat = np.zeros(n, dtype=bool)
+
     from ..progress import progress
 
-    # long cycles take seconds here: show it (short ones would only flicker)
-    steps = progress(range(n), desc=f"{cycle.name}: external inputs", mininterval=0.5) if n > 20000 else range(n)
-    for k in steps:
-        a = (speed[k + 1] - achieved[k]) / dt
-        t, vm, ma = torque(achieved[k], a, k)
-        demand[k] = t
-        v_prev = 0.5 * (achieved[k - 1] + achieved[k]) if k > 0 else vm
-        if not ok(t, vm, v_prev):
-            # bisection on the acceleration: the largest one the powertrain can deliver
-            lo, hi = min(0.0, a), a
-            for _ in range(30):
-                mid = 0.5 * (lo + hi)
-                tm, vmm, _ = torque(achieved[k], mid, k)
-                if ok(tm, vmm, v_prev):
-                    lo = mid
-                else:
-                    hi = mid
-            a = lo
+    # long saturated stretches take seconds: show it (short ones would only flicker)
+    walk = progress(total=len(bad), desc=f"{cycle.name}: saturated steps", mininterval=0.5) if len(bad) > 2000 else None
+    k_done = 0  # steps before k_done are final
+    for k_bad in bad:
+        if walk is not None:
+            walk.update(1)
+        if k_bad < k_done:
+            continue
+        k = int(k_bad)
+        while k < n:
+            a = (speed[k + 1] - achieved[k]) / dt
             t, vm, ma = torque(achieved[k], a, k)
-            sat[k] = True
-        achieved[k + 1] = max(achieved[k] + a * dt, 0.0)
-        a = (achieved[k + 1] - achieved[k]) / dt
-        tau[k], accel[k], m_add[k] = t, a, ma
+            demand[k] = t
+            v_prev = 0.5 * (achieved[k - 1] + achieved[k]) if k > 0 else vm
+            if not ok(t, vm, v_prev):
+                # bisection on the acceleration: the largest one the powertrain can deliver
+                lo, hi = min(0.0, a), a
+                for _ in range(30):
+                    mid = 0.5 * (lo + hi)
+                    tm, vmm, _ = torque(achieved[k], mid, k)
+                    if ok(tm, vmm, v_prev):
+                        lo = mid
+                    else:
+                        hi = mid
+                a = lo
+                t, vm, ma = torque(achieved[k], a, k)
+                sat[k] = True
+            achieved[k + 1] = max(achieved[k] + a * dt, 0.0)
+            tau[k], accel[k], m_add[k] = t, (achieved[k + 1] - achieved[k]) / dt, ma
+            k += 1
+            # back on the cycle for two samples: from step k on, pass 1 assumed the right state
+            if abs(achieved[k] - speed[k]) <= 1e-12 and abs(achieved[k - 1] - speed[k - 1]) <= 1e-12:
+                achieved[k] = speed[k]
+                break
+        k_done = k
+    if walk is not None:
+        walk.close()
     v_mean = 0.5 * (achieved[:-1] + achieved[1:])
     omega = v_mean / rw
     omega_prev = np.concatenate([[omega[0] if n else 0.0], omega[:-1]])
