@@ -79,11 +79,14 @@ def _num(src, key, val, allowed, *, integer=False, lo=None, hi=None, lo_open=Fal
             raise InputError(src, key, val, allowed) from None
     if isinstance(val, bool) or not isinstance(val, (int, float)):
         raise InputError(src, key, val, allowed)
-    if integer and (not isinstance(val, int) and not float(val).is_integer()):
+    try:
+        f = float(val)
+    except OverflowError:  # an int beyond the float range
+        raise InputError(src, key, val, allowed) from None
+    # finite first: a huge float is "integer" and would become an int numpy cannot test
+    if not np.isfinite(f) or (integer and not f.is_integer()):
         raise InputError(src, key, val, allowed)
-    v = int(val) if integer else float(val)
-    if not np.isfinite(v):
-        raise InputError(src, key, val, allowed)
+    v = int(val) if integer else f
     if lo is not None and (v <= lo if lo_open else v < lo):
         raise InputError(src, key, val, allowed)
     if hi is not None and (v >= hi if hi_open else v > hi):
