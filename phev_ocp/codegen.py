@@ -230,8 +230,14 @@ class ColumnEvaluator:
             except (OSError, RuntimeError) as exc:  # an unusable compiler: the VM does the same
                 warnings.warn(f"codegen: C code generation of {fun.name()} failed ({exc}); using the CasADi VM")
                 lib_path = None
+            lib = None
             if lib_path:
-                lib = ctypes.CDLL(str(lib_path))
+                try:
+                    lib = ctypes.CDLL(str(lib_path))
+                except OSError as exc:  # a damaged cached library: the VM does the same
+                    warnings.warn(f"codegen: cannot load {lib_path} ({exc}); using the CasADi VM "
+                                  f"(delete the file to rebuild it)")
+            if lib is not None:
                 cols = getattr(lib, f"{fun.name()}_columns")
                 pp = ctypes.POINTER(ctypes.POINTER(ctypes.c_double))
                 ll = ctypes.POINTER(ctypes.c_longlong)

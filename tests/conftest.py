@@ -10,3 +10,12 @@ def builtin_cycle_head(tmp_path_factory, name: str, seconds: int):
     path = tmp_path_factory.mktemp("cyc") / f"{name}_{seconds}s.csv"
     path.write_text("\n".join(lines[:seconds + 2]) + "\n")
     return load_cycle(path)
+
+
+def pytest_collection_modifyitems(config, items):
+    """With ``PHEV_OCP_FAST_FIRST=1`` (the mutation check, tests/mutation/run_mutmut.sh) the DP
+    tests run last, so that a mutant is killed by the fast known-answer tests when they can."""
+    import os
+
+    if os.environ.get("PHEV_OCP_FAST_FIRST"):
+        items.sort(key=lambda item: item.nodeid.startswith("tests/test_dp.py"))

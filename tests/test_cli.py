@@ -6,6 +6,7 @@ import sys
 
 import pytest
 
+from phev_ocp import codegen
 from phev_ocp.cli import main
 from phev_ocp.models import build_model
 
@@ -63,6 +64,34 @@ def test_inspect_jacobian_and_codegen(tmp_path, capsys):
     assert csrc and "casadi" in csrc[0].read_text()[:2000].lower()
 
 
+@pytest.mark.skipif(codegen.compiler() is None, reason="no C compiler")
+def test_inspect_codegen_c_compiles_and_agrees_with_the_function(tmp_path, capsys):
+    """The exported C of ``step`` compiles, and the library gives the Function's numbers."""
+    import casadi as ca
+    import numpy as np
+
+    out = tmp_path / "c"
+    assert main(["inspect", "ext-bwd", "--codegen", str(out)]) == 0
+    assert f"C code written to {out / (EXT.step.name() + '.c')}" in capsys.readouterr().out
+    src = out / f"{EXT.step.name()}.c"
+    assert sorted(p.name for p in out.iterdir()) == sorted([src.name, src.with_suffix(".h").name])
+    lib = tmp_path / "step.so"
+    proc = subprocess.run([codegen.compiler(), "-O1", "-fPIC", "-shared", str(src), "-o", str(lib), "-lm"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    ext = ca.external(EXT.step.name(), str(lib))
+    rng = np.random.default_rng(5)
+    n = 64
+    X = EXT.encoder.x(rng.uniform(0.2, 0.8, n), rng.integers(0, 2, n), rng.integers(1, 13, n))
+    U = EXT.encoder.u(rng.uniform(0, 900, n), rng.integers(0, 2, n), rng.integers(1, 13, n))
+    V = np.vstack([rng.uniform(-8000, 8000, n), rng.uniform(0.0, 30.0, n), rng.uniform(0.0, 30.0, n)])
+    P = np.tile(EXT.default_p()[:, None], (1, n))
+    got, want = ext.map(n)(X, U, V, P), EXT.step.map(n)(X, U, V, P)
+    assert len(got) == len(want) == EXT.step.n_out()
+    for j, (a, b) in enumerate(zip(got, want)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-9, err_msg=EXT.step.name_out(j))
+
+
 @pytest.mark.parametrize("argv", [
     ["inspect", "nope"],
     ["inspect", "bwd", "--eval", "gear=99"],
@@ -94,7 +123,9 @@ def test_console_script_exit_code():
 def test_demo_models_only(capsys):
     assert main(["demo", "--models-only", "--cycle", "manhattan"]) == 0
     out = capsys.readouterr().out
-    assert "bwd" in out and "ext-bwd" in out
+    # one line per model, named at its start ("bwd" alone is also inside "ext-bwd")
+    models = [ln.split()[0] for ln in out.splitlines() if "electric drive" in ln]
+    assert models == ["bwd", "ext-bwd"]
 
 
 def test_solve_soc_final_sweep_in_parallel(tmp_path, capsys):
@@ -105,14 +136,15 @@ def test_solve_soc_final_sweep_in_parallel(tmp_path, capsys):
     out = tmp_path / "sweep"
     rc = main(["--quiet", "solve", "problems/manhattan_bwd.yaml", "--out", str(out), "--set", "solver=dp_fast",
                "--set", "horizon_steps=150", "--soc-final", "0.29:0.30:0.01", "--jobs", "2", "--no-plots"])
-    rows = list(csv.DictReader((out / "sweep.csv").open()))
-    assert [float(r["soc_final_target"]) for r in rows] == [0.29, 0.30]
+    rows = list(csv.DictReader((out / "summary.csv").open()))
+    assert [float(r["soc_final"]) for r in rows] == [0.29, 0.30]
     for r in rows:
-        res = json.loads((out / f"soc_final_{float(r['soc_final_target']):.4f}" / "result.json").read_text())
+        res = json.loads((out / "runs" / r["run"] / "result.json").read_text())
         assert res["status"] == r["status"]
         if res["status"] == "ok":
-            assert abs(res["soc_final"] - res["soc_target"]) <= 0.005
-    assert rc == (0 if all(r["status"] == "ok" for r in rows) else 1)
+            assert abs(res["soc_final"] - float(r["soc_final"])) <= 0.005
+    # both targets are reachable on this cycle: every run is ok and so is the exit code
+    assert [r["status"] for r in rows] == ["ok", "ok"] and rc == 0
     # a lower final SoC never needs more fuel
     fuel = [float(r["fuel_l"]) for r in rows]
     assert fuel[0] <= fuel[1] + 1e-9

@@ -159,11 +159,15 @@ _VALUES = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 def test_any_eval_string_is_ok_or_one_line_exit_2(capsys, pairs):
     text = ",".join(f"{k}={v}" for k, v in pairs)
-    rc, _, err = _run(capsys, ["inspect", "bwd", "--eval", text])
-    assert rc in (0, 2)
+    rc, out, err = _run(capsys, ["inspect", "bwd", "--eval", text])
     assert "Traceback" not in err
-    if rc == 2:
+    # an unknown key, a value that is no number and a non-finite number are always refused
+    if any(k == "bogus" or str(v).lower() in ("", "x", "--", "0x1", "1e400", "nan", "inf", "-inf") for k, v in pairs):
         _one_line_error(rc, err)
+    elif rc != 0:
+        _one_line_error(rc, err)
+    else:  # accepted: the point was evaluated and its breakdown printed
+        assert "p_batt_w" in out and "fuel_kg" in out, out[-500:]
 
 
 def test_a_dp_grid_too_large_for_memory_is_refused_with_its_size(capsys, tmp_path):
@@ -240,12 +244,15 @@ def test_any_broken_problem_keeps_the_contract(capsys, tmp_path_factory, changes
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         rc, _, err = _run(capsys, ["--quiet", "solve", str(prob), "--out", str(out), "--no-plots"])
-    assert rc in (0, 1, 2) and "Traceback" not in err
+    assert "Traceback" not in err
     if rc == 2:
         _one_line_error(rc, err)
         assert not out.exists()
     else:
         assert sorted(p.name for p in out.iterdir()) in (["result.json"], ["result.json", "trajectory.csv"])
+        # exit 0 exactly when the written result is ok, 1 when it is infeasible or failed
+        status = json.loads((out / "result.json").read_text())["status"]
+        assert (rc, status in ("infeasible", "failed")) in ((0, False), (1, True)), (rc, status)
 
 
 def test_ctrl_c_stops_a_sweep_and_cancels_the_pending_runs(tmp_path):
@@ -272,5 +279,7 @@ def test_ctrl_c_stops_a_sweep_and_cancels_the_pending_runs(tmp_path):
     assert b"Traceback" not in err
     assert stopped_s < 10.0
     # the 21 targets were not all solved
-    done = [p for p in out.iterdir()] if out.exists() else []
-    assert len(done) < 21 and not (out / "sweep.json").exists()
+    done = [p for p in (out / "runs").iterdir()] if (out / "runs").exists() else []
+    assert len(done) < 21 and not (out / "summary.csv").exists()
+    # no half-written Result: every run folder is whole (Result.write renames it into place)
+    assert all((p / "result.json").is_file() for p in done if not p.name.startswith("."))

@@ -94,3 +94,146 @@ def test_dp_tabulation_function_compiled_equals_vm():
     ref = m.evaluate(X.T, U.T, V.T)
     np.testing.assert_allclose(out_c[c.names_out.index("fuel_kg")], ref["fuel_kg"].ravel(), rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(out_c[c.names_out.index("margins")], ref["margins"].T, rtol=1e-12, atol=1e-9)
+
+
+# ---------------------------------------------------------- the cache and the fallbacks ------
+def _fake_cc(tmp_path, body: str) -> str:
+    """An executable standing in for the C compiler."""
+    cc = tmp_path / "fake-cc"
+    cc.write_text("#!/bin/sh\n" + body + "\n")
+    cc.chmod(0o755)
+    return str(cc)
+
+
+def test_no_compiler_means_the_casadi_vm(tmp_path, monkeypatch):
+    """A machine without a C compiler: no $CC, no gcc, no cc on PATH."""
+    monkeypatch.setenv("PHEV_OCP_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("CC", "no-such-compiler")
+    monkeypatch.setenv("PATH", str(tmp_path / "empty"))
+    assert codegen.compiler() is None
+    assert codegen.compile_source("int f(void) { return 1; }", "x", "test", [["-O2"]]) is None
+    assert codegen.compiled_functions([_fun()], "cg_none", "test") is None
+    ev = ColumnEvaluator(_fun(), "test", codegen=True)
+    assert ev.backend == "casadi-vm"
+    rng = np.random.default_rng(2)
+    X, U, p = rng.normal(size=(40, 2)), rng.normal(size=(40, 3)), np.array([0.4, 0.1])
+    for a, r in zip(ev(X, U, p), _reference(_fun(), X, U, p)):
+        np.testing.assert_allclose(a, r, rtol=1e-14, atol=1e-15)
+    assert not (tmp_path / "cache").exists()  # nothing was written
+
+
+def test_dp_without_a_compiler_tabulates_in_the_vm_with_the_same_answer(tmp_path, monkeypatch, tmp_path_factory):
+    """The DP's tabulation and battery table fall back to the CasADi VM and give the same
+    solution (docs/architecture.md, "Generated C")."""
+    from phev_ocp.methods.dp import DPSolver
+    from phev_ocp.problem import load_problem, problems_dir
+    from phev_ocp.progress import set_quiet
+
+    set_quiet(True)
+    sets = {"solver": "dp_fast", "horizon_steps": 25}
+    prob = load_problem(problems_dir() / "manhattan_ext_bwd.yaml", sets)
+    with_cc = DPSolver.from_options(prob.solver.options).solve(prob) if codegen.compiler() else None
+    monkeypatch.setenv("PHEV_OCP_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("CC", "no-such-compiler")
+    monkeypatch.setenv("PATH", str(tmp_path / "empty"))
+    prob = load_problem(problems_dir() / "manhattan_ext_bwd.yaml", sets)  # a fresh model: nothing memoised
+    vm = DPSolver.from_options(prob.solver.options).solve(prob)
+    assert vm.status == "ok", vm.message
+    assert vm.metadata["tabulation"]["backend"] == "casadi-vm"
+    assert not (tmp_path / "cache").exists()
+    if with_cc is not None:
+        assert with_cc.metadata["tabulation"]["backend"] != "casadi-vm"
+        for k in ("fuel_kg", "soc_final", "n_engine_on", "n_gear_shifts"):
+            assert vm.summary[k] == with_cc.summary[k], k
+
+
+@needs_cc
+def test_cache_key_covers_source_flags_machine_and_casadi(tmp_path, monkeypatch):
+    monkeypatch.setenv("PHEV_OCP_CACHE", str(tmp_path))
+    src = "double f(double x) { return 2 * x; }\n"
+    a = codegen.compile_source(src, "k", "test", [["-O2"]])
+    assert a is not None and a.parent == tmp_path / "test" and a.name.startswith("k_")
+    stamp = a.stat().st_mtime_ns
+    assert codegen.compile_source(src, "k", "test", [["-O2"]]) == a and a.stat().st_mtime_ns == stamp  # reused
+    keys = {a.name}
+    keys.add(codegen.compile_source(src + "\n", "k", "test", [["-O2"]]).name)
+    keys.add(codegen.compile_source(src, "k", "test", [["-O1"]]).name)
+    monkeypatch.setattr(codegen.platform, "machine", lambda: "another-machine")
+    keys.add(codegen.compile_source(src, "k", "test", [["-O2"]]).name)
+    monkeypatch.undo()
+    monkeypatch.setenv("PHEV_OCP_CACHE", str(tmp_path))
+    monkeypatch.setattr(codegen.ca, "__version__", "0.0.0-other")
+    keys.add(codegen.compile_source(src, "k", "test", [["-O2"]]).name)
+    assert len(keys) == 5
+    # no temporary file is left next to the libraries
+    assert sorted(p.name.startswith(".") for p in (tmp_path / "test").iterdir()) == [False] * 5
+
+
+@needs_cc
+def test_a_changed_function_never_loads_the_stale_library(tmp_path, monkeypatch):
+    """Two Functions with the same name and different expressions: each evaluator gets its own
+    library (the key hashes the generated source), so the old one is never used."""
+    monkeypatch.setenv("PHEV_OCP_CACHE", str(tmp_path))
+    x = ca.SX.sym("x")
+    old = ca.Function("same_name", [x], [2 * x], ["x"], ["y"])
+    new = ca.Function("same_name", [x], [3 * x], ["x"], ["y"])
+    ev_old = ColumnEvaluator(old, "test", codegen=True, threads=1)
+    ev_new = ColumnEvaluator(new, "test", codegen=True, threads=1)
+    assert ev_old.backend != "casadi-vm" and ev_new.backend != "casadi-vm"
+    pts = np.array([1.0, 2.0, 5.0])
+    np.testing.assert_array_equal(ev_old(pts)[0], 2 * pts)
+    np.testing.assert_array_equal(ev_new(pts)[0], 3 * pts)
+    assert len(list((tmp_path / "test").glob("same_name_*.so"))) == 2
+
+
+def test_a_failing_compiler_means_the_vm_and_leaves_no_files(tmp_path, monkeypatch):
+    monkeypatch.setenv("PHEV_OCP_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("CC", _fake_cc(tmp_path, "echo 'error: broken' >&2; exit 1"))
+    assert codegen.compiler() == str(tmp_path / "fake-cc")
+    ev = ColumnEvaluator(_fun(), "test", codegen=True)
+    assert ev.backend == "casadi-vm"
+    rng = np.random.default_rng(4)
+    X, U, p = rng.normal(size=(10, 2)), rng.normal(size=(10, 3)), np.array([0.1, 0.2])
+    for a, r in zip(ev(X, U, p), _reference(_fun(), X, U, p)):
+        np.testing.assert_allclose(a, r, rtol=1e-14, atol=1e-15)
+    assert list((tmp_path / "cache" / "test").iterdir()) == []  # no source, no partial library
+
+
+@needs_cc
+def test_a_compiler_without_openmp_gives_the_serial_c_loop(tmp_path, monkeypatch):
+    real = codegen.compiler()
+    monkeypatch.setenv("PHEV_OCP_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("CC", _fake_cc(tmp_path, 'for a in "$@"; do [ "$a" = -fopenmp ] && exit 1; done\n'
+                                                f'exec {real} "$@"'))
+    ev = ColumnEvaluator(_fun(), "test", codegen=True, threads=2)
+    assert ev.backend == "c"
+    rng = np.random.default_rng(6)
+    X, U, p = rng.normal(size=(100, 2)), rng.normal(size=(100, 3)), np.array([0.3, -0.3])
+    for a, r in zip(ev(X, U, p), _reference(_fun(), X, U, p)):
+        np.testing.assert_allclose(a, r, rtol=1e-13, atol=1e-14)
+
+
+def test_an_unusable_compiler_is_a_warning_and_the_vm(tmp_path, monkeypatch):
+    """A compiler that cannot even be started (OSError) is the VM, with a warning."""
+    monkeypatch.setenv("PHEV_OCP_CACHE", str(tmp_path / "cache"))
+    bad = tmp_path / "not-executable-cc"
+    bad.write_text("#!/nonexistent/interpreter\n")
+    bad.chmod(0o755)
+    monkeypatch.setenv("CC", str(bad))
+    with pytest.warns(UserWarning, match="using the CasADi VM"):
+        ev = ColumnEvaluator(_fun(), "test", codegen=True)
+    assert ev.backend == "casadi-vm"
+
+
+@needs_cc
+def test_a_damaged_cached_library_is_a_warning_and_the_vm(tmp_path, monkeypatch):
+    """A library file that cannot be loaded (truncated, wrong format) does not crash a run."""
+    monkeypatch.setenv("PHEV_OCP_CACHE", str(tmp_path))
+    x = ca.SX.sym("x")
+    f = ca.Function("damaged", [x], [4 * x], ["x"], ["y"])
+    lib = codegen.compile_columns(f, "test")  # compiled, not loaded: a loaded file is mapped
+    lib.write_bytes(b"not a shared library")
+    with pytest.warns(UserWarning, match="cannot load"):
+        ev = ColumnEvaluator(f, "test", codegen=True, threads=1)
+    assert ev.backend == "casadi-vm"
+    np.testing.assert_array_equal(ev(np.array([1.0, 2.0]))[0], [4.0, 8.0])

@@ -2,14 +2,14 @@
 re-simulation, model ordering, infeasibility, option validation, CLI integration and a stored
 regression.  The tabulation and the battery table: tests/test_dp_tabulate.py.
 
-Regression data: tests/data/dp_regression.csv.  Regenerate (only after an intended change of
-the model or the DP) with ``PHEV_OCP_REGEN=1 pytest tests/test_dp.py -k regression``.
+Regression data: tests/data/dp_regression.csv, cases and writer in tests/dp_regression.py.
+Regenerate (only after an intended change of the model or the DP) with
+``python tests/dp_regression.py --write`` and commit the CSV's diff with the change.
 """
 from __future__ import annotations
 
 import csv
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -45,10 +45,11 @@ def tiny_problem(csv_path, model, levels, torque_levels=3, **extra):
                           "solver": solver}, "tiny", None)
 
 
-def brute_force(prob, torque_levels=3):
-    """Minimum of fuel + K_f (SoC_N - SoC_f)^2 over *every* control sequence of the DP's control
+def brute_force(prob, torque_levels=3, k_f=K_F, band=None):
+    """Minimum of fuel + k_f (SoC_N - SoC_f)^2 over *every* control sequence of the DP's control
     set, simulated through ``model.step`` (batched over all partial sequences per step), keeping
-    the sequences whose margins are all >= 0 and whose SoC stays in the grid range.
+    the sequences whose margins are all >= 0 and whose SoC stays in the grid range (and, with
+    ``band``, ends within ``band`` of SoC_f: the exact terminal).
 
     Returns (J_min, the optimal controls as a (nu, N) matrix).
     """
@@ -76,7 +77,10 @@ def brute_force(prob, torque_levels=3):
         X = r["x_next"][:, keep]
         J = (np.repeat(J, nu) + r["fuel_kg"].ravel())[keep]
         hist = np.vstack([np.repeat(hist, nu, axis=1)[:, keep], (keep % nu)[None, :]])
-    Jt = J + K_F * (m.encoder.decode_x(X)["soc"] - prob.soc_final) ** 2
+    soc_n = m.encoder.decode_x(X)["soc"]
+    Jt = J + k_f * (soc_n - prob.soc_final) ** 2
+    if band is not None:
+        Jt = np.where(np.abs(soc_n - prob.soc_final) <= band, Jt, np.inf)
     i = int(np.argmin(Jt))
     Ubest = np.stack([ctrl_sets[k][:, hist[k, i]] for k in range(n)], 1)
     return float(Jt[i]), Ubest
@@ -100,6 +104,11 @@ def test_dp_equals_brute_force_and_error_shrinks(tiny_csv, model):
         p = tiny_problem(tiny_csv, model, levels)
         res, vf = DPSolver.from_options(p.solver.options).solve_with_value(p)
         assert res.status == "ok", res.message
+        # the penalty terminal (eq. 40): K_f (SoC - SoC_f)^2 on the whole grid, which is its interval
+        grid = np.linspace(SOC_LO, SOC_HI, levels)
+        np.testing.assert_allclose(vf.V[-1], np.tile(K_F * (grid - 0.3) ** 2, (vf.V.shape[1], 1)), rtol=1e-12)
+        np.testing.assert_allclose(vf.bounds[-1], np.tile([SOC_LO, SOC_HI, K_F * 0.005 ** 2, K_F * 0.005 ** 2],
+                                                          (vf.V.shape[1], 1)), rtol=1e-9)
         # the DP's sequence is never better than the true optimum (it is one of the sequences) ...
         assert total_cost(res) >= j_brute - 1e-12
         errs.append(abs(res.metadata["dp_cost_kg"] - j_brute))
@@ -111,6 +120,62 @@ def test_dp_equals_brute_force_and_error_shrinks(tiny_csv, model):
     assert errs[-1] < 0.01 * errs[0]
     assert errs[-1] < 1e-5 * j_brute * 100
     assert errs[2] < errs[0] and errs[3] < errs[1]
+
+
+@pytest.mark.parametrize("model, band, k_f", [("bwd", 0.00147, 1e3), ("ext-bwd", 0.00247, 1e3)])
+def test_dp_exact_terminal_with_k_f_equals_brute_force(tiny_csv, model, band, k_f):
+    """``terminal: exact`` with K_f > 0: a hard band around SoC_f *and* the quadratic inside it.
+    The band's edges lie off the grid nodes, so the boundary values of the terminal interval are
+    what the recursion interpolates next to them."""
+    prob = tiny_problem(tiny_csv, model, 5)
+    j_band, _ = brute_force(prob, k_f=k_f, band=band)
+    j_free, _ = brute_force(prob, k_f=k_f)
+    j_flat, _ = brute_force(prob, k_f=0.0, band=band)
+    assert np.isfinite(j_band) and j_band > j_free  # the band binds ...
+    assert j_band > j_flat + 1e-4  # ... and so does the quadratic inside it
+    errs = []
+    for levels in (21, 81):
+        p = tiny_problem(tiny_csv, model, levels, terminal="exact", terminal_band=band, k_f=k_f)
+        res, vf = DPSolver.from_options(p.solver.options).solve_with_value(p)
+        assert res.status == "ok", res.message
+        assert abs(res.summary["soc_final"] - 0.3) <= band + 1e-9
+        cost = res.summary["fuel_kg"] + k_f * (res.summary["soc_final"] - 0.3) ** 2
+        assert cost >= j_band - 1e-12
+        if levels >= 81:
+            assert cost == pytest.approx(j_band, rel=1e-9)
+        errs.append(abs(res.metadata["dp_cost_kg"] - j_band))
+        # the terminal cost itself: the quadratic inside the band, +inf outside, and the band's
+        # ends with their quadratic values
+        g = p.solver.options
+        grid = np.linspace(SOC_LO, SOC_HI, levels)
+        inside = np.abs(grid - 0.3) <= band
+        want = np.where(inside, k_f * (grid - 0.3) ** 2, np.inf)
+        for d in range(vf.V.shape[1]):
+            np.testing.assert_allclose(vf.V[-1, d], want, rtol=1e-12, atol=0)
+            np.testing.assert_allclose(vf.bounds[-1, d], [0.3 - band, 0.3 + band, k_f * band ** 2, k_f * band ** 2],
+                                       rtol=1e-9)
+        assert res.metadata["terminal_band"] == band and g["terminal"] == "exact"
+        assert vf.V.shape == (5, 24 if model == "ext-bwd" else 1, levels)  # one state for BWD
+    assert errs[1] < errs[0]  # the predicted optimum's interpolation error shrinks with the grid
+
+
+def test_dp_exact_terminal_band_defaults_to_one_grid_step(tiny_csv):
+    p = tiny_problem(tiny_csv, "bwd", 41, terminal="exact", k_f=0.0, terminal_tol=0.004)
+    res, vf = DPSolver.from_options(p.solver.options).solve_with_value(p)
+    h = (SOC_HI - SOC_LO) / 40
+    assert res.metadata["terminal_band"] == pytest.approx(h, rel=1e-12)
+    assert list(vf.bounds[-1, 0]) == pytest.approx([0.3 - h, 0.3 + h, 0.0, 0.0], abs=1e-15)
+    # the band's ends are grid nodes here, and inside it: three finite terminal nodes
+    assert np.flatnonzero(np.isfinite(vf.V[-1, 0])).tolist() == [19, 20, 21]
+    # a band wider than the grid is cut to the grid
+    p = tiny_problem(tiny_csv, "bwd", 41, terminal="exact", k_f=K_F, terminal_band=0.01)
+    res, vf = DPSolver.from_options(p.solver.options).solve_with_value(p)
+    assert list(vf.bounds[-1, 0]) == pytest.approx([SOC_LO, SOC_HI, K_F * 0.005 ** 2, K_F * 0.005 ** 2], rel=1e-9)
+    assert np.isfinite(vf.V[-1, 0]).all()
+    # the default band is never wider than terminal_tol
+    p = tiny_problem(tiny_csv, "bwd", 41, terminal="exact", k_f=0.0, terminal_tol=1e-4)
+    res, _ = DPSolver.from_options(p.solver.options).solve_with_value(p)
+    assert res.metadata["terminal_band"] == pytest.approx(1e-4, rel=1e-12)
 
 
 @pytest.fixture(scope="module")
@@ -154,6 +219,62 @@ def test_value_function_slope(short_runs):
     assert lam == pytest.approx(fd, rel=0.2)
     _, _, vfe = short_runs["ext_bwd"]
     assert np.isfinite(vfe.dV_dsoc(0, p.soc_initial, 0, 1))
+
+
+def test_value_function_known_answers():
+    """``ValueFunction.value`` and ``dV_dsoc`` on a hand-made table: grid 0.20 .. 0.40 in steps
+    of 0.05, node 0.20 outside the feasible interval [0.23, 0.40] whose lower end costs 1.1."""
+    g = np.linspace(0.2, 0.4, 5)
+    row = np.array([np.inf, 1.0, 0.8, 0.7, 0.65])
+    V = np.full((2, 24, 5), np.inf)
+    B = np.tile(np.array([np.inf, -np.inf, np.inf, np.inf]), (2, 24, 1))
+    d = 1 * 12 + 3 - 1  # the mode (engine on, gear 3)
+    V[0, d], B[0, d] = row, [0.23, 0.40, 1.1, 0.65]
+    vf = ValueFunction(soc_grid=g, V=V, bounds=B, extended=True, n_gears=12)
+    assert vf.n_steps == 1
+    val = lambda soc: vf.value(0, soc, 1, 3)  # noqa: E731
+    assert val(0.30) == pytest.approx(0.8, abs=1e-15)
+    assert val(0.325) == pytest.approx(0.75, abs=1e-15)
+    assert val(0.24) == pytest.approx(1.1 + 0.5 * (1.0 - 1.1), abs=1e-12)  # between the interval's end and 0.25
+    assert val(0.22) == np.inf and vf.value(0, 0.30, 0, 3) == np.inf  # outside; another mode
+    # slopes: one-sided next to the infinite node and at the top end, central inside
+    # nodes: 0.25 -> (0.8 - 1.0) / 0.05 = -4; 0.30 -> (0.7 - 1.0) / 0.1 = -3; 0.35 -> -1.5; 0.40 -> -1
+    lam = lambda soc: vf.dV_dsoc(0, soc, 1, 3)  # noqa: E731
+    assert lam(0.25) == pytest.approx(-4.0, rel=1e-12)
+    assert lam(0.275) == pytest.approx(-3.5, rel=1e-12)
+    assert lam(0.35) == pytest.approx(-1.5, rel=1e-12)
+    assert lam(0.45) == pytest.approx(-1.0, rel=1e-12)  # clamped to the grid
+    assert np.isnan(lam(0.2))  # no two finite neighbours
+    # more rows (step 1): finite at the bottom end, infinite at the top, an isolated node
+    V[1, 0] = [2.0, 1.0, 0.8, np.inf, np.inf]  # the mode (engine off, gear 1): the default
+    V[1, 1] = [np.inf, np.inf, 0.8, np.inf, np.inf]
+    assert vf.dV_dsoc(1, 0.20) == pytest.approx(-20.0, rel=1e-12)  # one-sided at the bottom end
+    assert vf.dV_dsoc(1, 0.30) == pytest.approx(-4.0, rel=1e-12)  # one-sided below an infinite node
+    assert vf.dV_dsoc(1, 0.30) == vf.dV_dsoc(1, 0.30, 0, 1)  # defaults: engine off, gear 1
+    assert np.isnan(vf.dV_dsoc(1, 0.30, 0, 2))  # no finite neighbour
+    # BWD: one discrete state, whatever the previous mode says
+    bwd = ValueFunction(soc_grid=g, V=V[:, d:d + 1], bounds=B[:, d:d + 1], extended=False, n_gears=12)
+    assert bwd.value(0, 0.325, 1, 7) == pytest.approx(0.75, abs=1e-15) and bwd.dV_dsoc(0, 0.35) == pytest.approx(-1.5)
+
+
+def test_value_function_lookup_at_the_grid_and_interval_edges():
+    """The recursion's interpolation (``kernels._lookup_v`` through ``ValueFunction.value``) in the
+    first and last grid cells, at the grid's ends and within BOUND_TOL beyond them, and in a cell
+    cut by the feasible interval's upper end."""
+    g = np.linspace(0.2, 0.4, 5)
+    V = np.array([[[2.0, 1.0, 0.8, 0.7, 0.5]], [[2.0, 1.0, 0.8, np.inf, np.inf]]])
+    B = np.array([[[0.2, 0.4, 2.0, 0.5]], [[0.2, 0.38, 2.0, 0.6]]])
+    vf = ValueFunction(soc_grid=g, V=V, bounds=B, extended=False, n_gears=12)
+    assert vf.value(0, 0.21) == pytest.approx(2.0 - 0.2 * 1.0, abs=1e-12)  # first cell
+    assert vf.value(0, 0.39) == pytest.approx(0.7 - 0.8 * 0.2, abs=1e-12)  # last cell
+    assert vf.value(0, 0.40) == pytest.approx(0.5, abs=1e-12)  # the last node, the interval's end
+    assert vf.value(0, 0.20) == pytest.approx(2.0, abs=1e-12)
+    assert vf.value(0, 0.40 + 5e-10) == pytest.approx(0.5, abs=1e-9)  # within BOUND_TOL: clamped
+    assert vf.value(0, 0.20 - 5e-10) == pytest.approx(2.0, abs=1e-9)
+    assert vf.value(0, 0.40 + 1e-8) == np.inf and vf.value(0, 0.20 - 1e-8) == np.inf
+    # the upper end 0.38 inside the cell 0.35 .. 0.40 (node 0.35 infinite too: between 0.30 and 0.38)
+    assert vf.value(1, 0.34) == pytest.approx(0.8 + (0.04 / 0.08) * (0.6 - 0.8), abs=1e-12)
+    assert vf.value(1, 0.38) == pytest.approx(0.6, abs=1e-12) and vf.value(1, 0.385) == np.inf
 
 
 @pytest.mark.parametrize("cycle", ["hdudds", "manhattan", "orange_county"])
@@ -303,37 +424,26 @@ def test_cli_solve_writes_result_files(tmp_path):
     assert set(TRAJECTORY_COLUMNS) <= set(rows[0])
 
 
-REG_CASES = [("hdudds", "bwd", 200), ("hdudds", "ext_bwd", 90), ("manhattan", "ext_bwd", 200)]
-
-
-def _regression_rows():
-    rows = []
-    for cyc, model, hz in REG_CASES:
-        p = load_problem(ROOT / "problems" / f"{cyc}_{model}.yaml", {"solver": "dp_fast", "horizon_steps": hz})
-        res = DPSolver.from_options(p.solver.options).solve(p)
-        s = res.summary
-        rows.append({"cycle": cyc, "model": model, "horizon_steps": hz, "preset": "dp_fast", "status": res.status,
-                     "fuel_kg": s["fuel_kg"], "soc_final": s["soc_final"], "n_engine_on": s["n_engine_on"],
-                     "n_gear_shifts": s["n_gear_shifts"]})
-    return rows
-
-
 def test_regression_against_stored_csv():
-    path = DATA / "dp_regression.csv"
-    rows = _regression_rows()
-    if os.environ.get("PHEV_OCP_REGEN"):
-        DATA.mkdir(exist_ok=True)
-        with open(path, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-            w.writeheader()
-            for r in rows:
-                w.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in r.items()})
-        pytest.skip("regenerated " + str(path))
-    with open(path) as fh:
-        stored = list(csv.DictReader(fh))
+    """Every column of tests/data/dp_regression.csv, recomputed (its provenance: the file's ``#``
+    lines; regenerate with ``python tests/dp_regression.py --write``, never from a test)."""
+    from dp_regression import FIELDS, TOLERANCES, compute_rows, read_rows
+
+    header, stored = read_rows()
+    assert header == FIELDS
+    rows = compute_rows()
     assert len(stored) == len(rows)
     for old, new in zip(stored, rows):
-        assert (old["cycle"], old["model"], int(old["horizon_steps"])) == (new["cycle"], new["model"], new["horizon_steps"])
-        assert new["status"] == old["status"]
-        assert new["fuel_kg"] == pytest.approx(float(old["fuel_kg"]), rel=1e-3)
-        assert new["soc_final"] == pytest.approx(float(old["soc_final"]), abs=2e-4)
+        case = (old["cycle"], old["model"], old["horizon_steps"])
+        assert (old["cycle"], old["model"], int(old["horizon_steps"]), old["preset"]) == \
+            (new["cycle"], new["model"], new["horizon_steps"], new["preset"])
+        for k in FIELDS[4:]:
+            if k in TOLERANCES:
+                kind, tol = TOLERANCES[k]
+                want = float(old[k])
+                assert new[k] == (pytest.approx(want, rel=tol) if kind == "rel" else pytest.approx(want, abs=tol)), \
+                    (case, k)
+            elif k.startswith("n_"):
+                assert new[k] == int(old[k]), (case, k)
+            else:
+                assert str(new[k]) == old[k], (case, k)

@@ -410,3 +410,165 @@ def test_rounded_table_corners_are_the_tables_away_from_corners_and_smooth_at_th
     d2 = ca.Function("d2", [s], [ca.hessian(clamp(s, 600.0, 2200.0, 2.0), s)[0]])
     assert float(d2(600.0)) == pytest.approx(1.0 / 8.0, rel=1e-9)
     assert float(d2(600.0 + 1e-9)) == pytest.approx(1.0 / 8.0, rel=1e-6)
+
+
+# ------------------------------------- EXT-BWD transient power per transition class ---------
+# Expected values from the paper's eqs 15-30 and the raw parameters, with the model's documented
+# readings (docs/models.md, "Decisions" 6-10): k_mcl = I_e / 2 (eq. 24 from the integral of eq. 20,
+# checked by test_eq24_k_mcl_matches_integrated_eq20), eq. 26 when s changes and m does not, eq. 27
+# when r changes and m does not, eq. 28 one-sided whenever m changes, the engine part of eq. 30
+# charged while the engine stays connected in the same gear.
+def _paper_transient(en_prev, gp, en, g, w, wp, td=1.0, tau_eR=200.0, tau_w=1500.0):
+    gb, inr, t = P.gearbox, P.inertias, P.transient
+    i_e = P.engine.inertia_kgm2
+    i_mg1 = P.mg.inertia_kgm2 + inr.clutch_disc_kgm2 + inr.input_shaft_kgm2
+    i_mg3 = i_mg1 + inr.countershaft_kgm2
+    om, om_prev = IO * H[g - 1] * w, IO * H[gp - 1] * wp
+    s_ch = gb.splitter_positions[g - 1] != gb.splitter_positions[gp - 1]
+    m_ch = gb.main_positions[g - 1] != gb.main_positions[gp - 1]
+    r_ch = gb.range_positions[g - 1] != gb.range_positions[gp - 1]
+    shift = g != gp
+    start, stays = en == 1 and en_prev == 0, en == 1 and en_prev == 1
+    # eq. 21 (omega_e = 0 while the engine is off) and eq. 23
+    om_e, om_e_prev = en * om, en_prev * om_prev
+    e_mcl = 0.5 * i_e * (om_e - om_e_prev) ** 2 if (start or (stays and shift)) else 0.0
+    e_s = 0.5 * i_mg1 * (om - om_prev) ** 2 if (s_ch and not m_ch) else 0.0  # eq. 26
+    rr_k, rr_p = gb.range_ratios[gb.range_positions[g - 1] - 1], gb.range_ratios[gb.range_positions[gp - 1] - 1]
+    i_mg2 = i_mg3 * (H[g - 1] / rr_k) ** 2 + inr.mainshaft_kgm2
+    e_r = 0.5 * i_mg2 * (IO * rr_k * w - IO * rr_p * wp) ** 2 if (r_ch and not m_ch) else 0.0  # eq. 27
+    e_mg = 0.5 * i_mg3 * max(om ** 2 - om_prev ** 2, 0.0) if m_ch else 0.0  # eq. 28
+    # eq. 29: kinetic energy at idle + drag over a constant-acceleration run-up
+    e = P.engine
+    w_idle = e.idle_speed_rpm * RPM
+    ts = np.linspace(0.0, t.time_to_idle_s, 4001)
+    ws = w_idle * ts / t.time_to_idle_s
+    drag = np.abs(np.interp(ws / RPM, e.drag_torque_nm.x, e.drag_torque_nm.y))
+    e_on = (0.5 * i_e * w_idle ** 2 + np.trapezoid(ws * drag, ts)) if start else 0.0
+    p_dyn = (e_mcl + e_s + e_r + e_mg + e_on) / td  # eq. 18
+    p_inertia = 0.5 * i_e * (om ** 2 - om_prev ** 2) / td if (stays and not shift) else 0.0  # eq. 30, engine
+    # Appendix C: the five transient modes; fractions of the 1 s reference step
+    if not en:
+        rc = 0.0
+    elif start:
+        rc = t.rc_engine_on_shift_m_fraction if m_ch else (
+            t.rc_engine_on_shift_no_m_fraction if shift else t.rc_engine_on_fraction)
+    else:
+        rc = t.rc_shift_m_fraction if m_ch else (t.rc_shift_no_m_fraction if shift else 0.0)
+    rc = min(rc * t.rc_reference_step_s / td, 1.0)
+    tau_e = en * tau_eR * (1 - rc)  # eq. 16
+    # eq. 3 (traction: divided by eta), eq. 15
+    eta = (gb.efficiency_direct_eff if H[g - 1] == 1.0 else gb.efficiency_indirect_eff) * P.final_drive.efficiency_eff
+    n_in = IO * H[g - 1] * w * 30 / math.pi
+    p0_over_w = IO * H[g - 1] * (gb.spin_loss_torque_nm + gb.spin_loss_torque_per_rpm_nm * n_in) \
+        + IO * P.final_drive.drag_torque_nm
+    tau_is = (tau_w / eta + p0_over_w) / (IO * H[g - 1])
+    tau_tr = (p_dyn + p_inertia) / max(om, 1.0)
+    return {"e_mcl_j": e_mcl, "e_sync_s_j": e_s, "e_sync_r_j": e_r, "e_mg_sync_j": e_mg, "e_e_on_j": e_on,
+            "p_dyn_loss_w": p_dyn, "p_engine_inertia_w": p_inertia, "r_c": rc, "tau_e_nm": tau_e,
+            "delta_tau_e_nm": tau_eR - tau_e, "tau_is_nm": tau_is,
+            "tau_transient_nm": tau_tr, "tau_mg_nm": tau_is + tau_tr - tau_e}
+
+
+TRANSITION_CASES = {
+    # name: (en_prev, gear_prev, en, gear, omega_w, omega_w_prev)
+    "in gear, accelerating (engine inertia charged)": (1, 8, 1, 8, 18.0, 17.0),
+    "in gear, decelerating (engine inertia returned)": (1, 8, 1, 8, 17.0, 18.0),
+    "engine stop": (1, 8, 0, 8, 18.0, 17.5),
+    "engine start": (0, 8, 1, 8, 18.0, 17.5),
+    "engine start + m-shift (downshift)": (0, 9, 1, 8, 18.0, 18.0),
+    "engine start + s-shift": (0, 7, 1, 8, 18.0, 17.5),
+    "engine start + r-shift": (0, 4, 1, 10, 8.0, 8.5),
+    "engine on, m-shift (downshift)": (1, 9, 1, 8, 15.0, 15.0),
+    "engine on, m-shift (upshift)": (1, 8, 1, 9, 15.0, 14.0),
+    "engine on, s-shift": (1, 7, 1, 8, 18.0, 17.5),
+    "engine on, r-shift": (1, 4, 1, 10, 8.0, 8.5),
+    "engine off, s+r shift": (0, 3, 0, 10, 8.0, 7.5),
+    "engine off, m-shift (upshift, no credit)": (0, 8, 0, 9, 15.0, 15.0),
+    "engine off, in gear": (0, 8, 0, 8, 15.0, 14.0),
+}
+
+
+@pytest.fixture(scope="module")
+def ext_half_step():
+    return build_model("ext-bwd", dt_s=0.5)
+
+
+@pytest.mark.parametrize("td", [1.0, 0.5])
+@pytest.mark.parametrize("case", list(TRANSITION_CASES))
+def test_ext_bwd_transient_power_per_transition_class(ext, ext_half_step, case, td):
+    """Every EXT-BWD transient output of one step, each transition class, against eqs 15-30."""
+    en_prev, gp, en, g, w, wp = TRANSITION_CASES[case]
+    m = ext if td == 1.0 else ext_half_step
+    tau_eR = 200.0 * en
+    r = _ext_point(m, en_prev, gp, en, g, w, wp, tau_eR=tau_eR)
+    want = _paper_transient(en_prev, gp, en, g, w, wp, td=td, tau_eR=tau_eR)
+    assert r["mg_torque_request_min_nm"] > 0  # not saturated: eq. 15 holds as written
+    for k, val in want.items():
+        if k == "e_e_on_j":
+            assert r[k] == pytest.approx(val, rel=1e-6), k  # the drag integral's quadrature
+        elif k in ("p_dyn_loss_w", "tau_transient_nm", "tau_mg_nm", "delta_tau_e_nm"):
+            assert r[k] == pytest.approx(val, rel=1e-6, abs=1e-9), k
+        else:
+            assert r[k] == pytest.approx(val, rel=1e-12, abs=1e-12), k
+    # the previous mode is what was applied (eq. 34)
+    assert list(r["x_next"][1:]) == list(m.x_vector(0.0, en, g)[1:])
+
+
+def test_transient_cases_cover_every_loss_term():
+    """The cases above exercise each energy of eq. 18, both signs of eq. 30's engine term and
+    every r_c mode of Appendix C (so a dropped term cannot hide behind a zero)."""
+    seen = {k: set() for k in ("e_mcl_j", "e_sync_s_j", "e_sync_r_j", "e_mg_sync_j", "e_e_on_j")}
+    signs, rcs = set(), set()
+    t = P.transient
+    for en_prev, gp, en, g, w, wp in TRANSITION_CASES.values():
+        want = _paper_transient(en_prev, gp, en, g, w, wp)
+        for k in seen:
+            seen[k].add(want[k] > 0)
+        signs.add(np.sign(want["p_engine_inertia_w"]))
+        rcs.add(want["r_c"])
+    assert all(v == {True, False} for v in seen.values()), seen
+    assert signs == {-1.0, 0.0, 1.0}
+    assert rcs == {0.0, t.rc_engine_on_fraction, t.rc_engine_on_shift_m_fraction, t.rc_engine_on_shift_no_m_fraction,
+                   t.rc_shift_m_fraction, t.rc_shift_no_m_fraction}
+
+
+def test_p_dyn_scales_and_engine_inertia_scale_act_on_their_terms(ext):
+    """Run-time knobs ``dyn_loss_scale``, ``engine_inertia_scale``, ``rc_scale`` scale exactly
+    their term of eq. 18 / 30 / 16."""
+    names = [q[0] for q in ext.signature.p]
+    p = ext.default_p()
+    p[names.index("dyn_loss_scale")], p[names.index("engine_inertia_scale")] = 0.5, 2.0
+    p[names.index("rc_scale")] = 0.5
+    start = _paper_transient(0, 7, 1, 8, 18.0, 17.5)
+    r = _ext_point(ext, 0, 7, 1, 8, 18.0, 17.5, p=p)
+    assert r["p_dyn_loss_w"] == pytest.approx(0.5 * start["p_dyn_loss_w"], rel=1e-9)
+    assert r["r_c"] == pytest.approx(0.5 * start["r_c"], rel=1e-12)
+    steady = _paper_transient(1, 8, 1, 8, 18.0, 17.0)
+    r = _ext_point(ext, 1, 8, 1, 8, 18.0, 17.0, p=p)
+    assert r["p_engine_inertia_w"] == pytest.approx(2.0 * steady["p_engine_inertia_w"], rel=1e-12)
+
+
+def test_eq30_m_add_known_answer():
+    """m_add of eq. 30 from the raw inertias: wheels and final drive at the wheel, output shaft and
+    propshaft through i_o, the input side (M/G, clutch disc, input shaft, countershaft, mainshaft)
+    through h_hat i_o; the engine is charged apart (docs/models.md, decision 6)."""
+    from phev_ocp.models.components import Components
+
+    i = P.inertias
+    comp = Components(P)
+    for h in (H[0], H[7], 1.0):
+        want = (i.wheels_total_kgm2 + i.final_drive_kgm2 + (i.output_shaft_kgm2 + i.propshaft_kgm2) * IO ** 2
+                + (P.mg.inertia_kgm2 + i.clutch_disc_kgm2 + i.input_shaft_kgm2 + i.countershaft_kgm2
+                   + i.mainshaft_kgm2) * (h * IO) ** 2) / RW ** 2
+        assert float(comp.m_add_kg(h)) == pytest.approx(want, rel=1e-12)
+
+
+@pytest.mark.parametrize("gear", [2, 12])
+def test_eq4_fuel_is_fuel_map_at_node(bwd, gear):
+    """At a node of the fuel map the step's fuel is the table value [g/h] over T_d."""
+    f = P.engine.fuel_map_g_per_h
+    i, j = 5, 7
+    w_e, tau = f.x[i] * RPM, f.y[j]
+    r = one(bwd, [0.3], bwd.u_vector(tau, 1, gear), [2000.0, w_e / (IO * H[gear - 1]), w_e / (IO * H[gear - 1])])
+    assert r["omega_e_radps"] == pytest.approx(w_e, rel=1e-12)
+    assert r["fuel_kg"] == pytest.approx(f.z[i, j] * 1e-3 / 3600.0 * bwd.dt_s, rel=1e-9)

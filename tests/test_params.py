@@ -17,7 +17,18 @@ def test_builtin_set_has_paper_values_and_provenance():
     p = load_params()
     assert p.vehicle.mass_kg == 12635 and p.vehicle.final_drive_ratio == 4.72
     assert p.gearbox.gear_ratios[0] == 14.94 and len(p.gearbox.gear_ratios) == 12
-    # Table 1: h = s * m * r for every gear, with the stage ratios implied by the table
+    # Table 1: h = s * m * r for every gear, with the stage ratios implied by the table: r from
+    # range_ratios, m from the direct-splitter gears of the high range (8, 10, 12), s from 11 / 12.
+    # The printed ratios are rounded to two decimals, hence 1 %.
+    gb = p.gearbox
+    h = gb.gear_ratios
+    s_ratio = (h[10] / h[11], 1.0)
+    m_ratio = (h[7], h[9], h[11])
+    for g in range(12):
+        pred = s_ratio[gb.splitter_positions[g] - 1] * m_ratio[gb.main_positions[g] - 1] \
+            * gb.range_ratios[gb.range_positions[g] - 1]
+        assert h[g] == pytest.approx(pred, rel=1e-2), g + 1
+    assert gb.range_ratios == (4.35, 1.0) and h[11] == 1.0
     assert p.provenance["vehicle.mass_kg"].status == "paper"
     assert p.provenance["mg.inertia_kgm2"].status == "estimated"
     assert p.provenance["transient.rc_engine_on_fraction"].status == "estimated"
@@ -108,10 +119,10 @@ def test_garbage_yaml_never_tracebacks(tmp_path_factory, text):
     d = tmp_path_factory.mktemp("y")
     f = d / "p.yaml"
     f.write_text(text)
-    try:
+    # no text of 400 characters is a whole parameter set: it must be refused, in one line
+    with pytest.raises(InputError) as exc:
         load_params(f)
-    except InputError as exc:
-        assert "\n" not in str(exc)
+    assert "\n" not in str(exc.value)
 
 
 @settings(max_examples=200, deadline=None)
@@ -147,6 +158,16 @@ def test_mutated_values_give_clean_errors(tmp_path_factory, group, value, pick):
     f = d / "bus.yaml"
     f.write_text(yaml.safe_dump(raw))
     try:
-        load_params(f)
+        ps = load_params(f)
     except InputError as exc:
         assert "\n" not in str(exc) and str(f) in str(exc)
+        return
+    # accepted: then the set holds exactly the value given (nothing replaced or defaulted)
+    key = keys[pick % len(keys)]
+    loaded = getattr(getattr(ps, group), key)
+    if isinstance(value, list):
+        assert tuple(float(x) for x in loaded) == tuple(float(x) for x in value)
+    elif isinstance(value, str) and not isinstance(loaded, (int, float)):
+        assert loaded == value
+    else:
+        assert value is not None and float(loaded) == float(value)

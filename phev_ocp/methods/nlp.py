@@ -468,8 +468,14 @@ class BonminMINLP(_NLPBase):
         bon = {"print_level": 0, "algorithm": "B-BB"}
         bon.update(self.options["bonmin"])
         opts = {"bonmin": bon, "print_time": False}
-        m, inp, n, x0, table, d, meta = self._solve_relaxed(problem, kind="minlp", plugin="bonmin",
-                                                            plugin_opts=opts)
+        try:
+            m, inp, n, x0, table, d, meta = self._solve_relaxed(problem, kind="minlp", plugin="bonmin",
+                                                                plugin_opts=opts)
+        except RuntimeError as exc:  # Bonmin throws ("Uncaught error in Bonmin") where IPOPT returns a status
+            text = str(exc).strip()
+            return Result(status="failed", method=self.method, model=problem.model.name, cycle=problem.cycle.name,
+                          message="minlp: Bonmin stopped with an error: "
+                                  + (text.splitlines()[-1].split(": ", 1)[-1] if text else "unknown"))
         gear = np.argmax(d["gear_w"], axis=0) + 1
         en = np.rint(d["engine_on"])
         # Bonmin's NLPs meet the full-load margin only to IPOPT's constraint tolerance (~1e-5 Nm

@@ -10,6 +10,8 @@ from pathlib import Path
 from ..registry import BENCH
 
 TARGETS_S = {"bwd": 3.0, "ext-bwd": 20.0}
+#: extra problem keys of the timed runs (empty for the benchmark; a test sets a short ``horizon_steps``)
+PROBLEM_SETS: dict = {}
 
 
 def _maxrss_mb() -> float:
@@ -35,7 +37,7 @@ def bench_dp(args) -> dict:
     report = {"preset": preset, "cycle": "hdudds", "cpu_count": os.cpu_count(),
               "load_average_1min": os.getloadavg()[0], "warmup_s": warmup, "runs": {}}
     for model in ("bwd", "ext-bwd"):
-        prob = load_problem(problems_dir() / f"hdudds_{model.replace('-', '_')}.yaml", {"solver": preset})
+        prob = load_problem(problems_dir() / f"hdudds_{model.replace('-', '_')}.yaml", {"solver": preset, **PROBLEM_SETS})
         solver = DPSolver.from_options(prob.solver.options, prob.solver.source)
         t = time.perf_counter()
         res = solver.solve(prob)

@@ -15,6 +15,9 @@ MODELS = (("ext-bwd", "ext_bwd"), ("bwd", "bwd"))
 # hdudds and orange_county stand still for their first ~20 steps (nothing to optimise there);
 # manhattan moves from step 12, so its first steps are the short-horizon test bed.
 SHORT_CYCLE = "manhattan"
+#: extra problem keys of the full-cycle runs and of ``bench nlp`` (empty for the study; a test
+#: sets a short ``horizon_steps``)
+PROBLEM_SETS: dict = {}
 # Settings per path.  Every IPOPT / Bonmin call is bounded by a wall-time limit, so a solve that
 # does not converge in time is a *failed* row with IPOPT's status (Maximum_WallTime_Exceeded).
 # The DP reference of the full cycles is the paper's resolution (dp_fast with --fast); short
@@ -107,12 +110,12 @@ def reproduce_nlp(args) -> int:
         for mname, suffix in MODELS:
             path = str(project_root() / "problems" / f"{cyc}_{suffix}.yaml")
             note(f"nlp study: {cyc} {mname} (full cycle)")
-            prob = load_problem(path, {"solver": "nlp_rounded"})
+            prob = load_problem(path, {"solver": "nlp_rounded", **PROBLEM_SETS})
             t0 = time.perf_counter()
             dp_res = dp_reference(prob, cfg["dp_preset"])
             dp = _row_dp(dp_res, time.perf_counter() - t0)
             socf = float(dp_res.summary["soc_final"]) if dp_res.status == "ok" else prob.soc_final
-            relaxed, rounded = _nlp_rows(path, {"soc_final": socf}, cfg)
+            relaxed, rounded = _nlp_rows(path, {**PROBLEM_SETS, "soc_final": socf}, cfg)
             rows.append(("full", cyc, mname, prob.inputs.n_steps, socf,
                          {"dp": dp, "relaxed": relaxed, "rounded": rounded}))
     path = str(project_root() / "problems" / f"{SHORT_CYCLE}_bwd.yaml")
@@ -207,7 +210,7 @@ def bench_nlp(args) -> dict:
     wall = 120.0 if args.fast else 300.0
     sets = {"solver": "nlp_rounded", "solver.warm_start": "dp", "solver.dp_preset": "dp_fast",
             "solver.ipopt.max_wall_time": wall, "solver.max_rounding_attempts": 2}
-    prob = load_problem(str(project_root() / "problems" / "hdudds_bwd.yaml"), sets)
+    prob = load_problem(str(project_root() / "problems" / "hdudds_bwd.yaml"), {**sets, **PROBLEM_SETS})
     t0 = time.perf_counter()
     r = solve(prob)
     total = time.perf_counter() - t0

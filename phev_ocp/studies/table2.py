@@ -17,6 +17,8 @@ PAPER_TABLE2 = {
 }
 CYCLES = ("hdudds", "manhattan", "orange_county")
 MODELS = ("bwd", "ext-bwd")
+#: extra problem keys of every run (empty for the study; a test sets a short ``horizon_steps``)
+PROBLEM_SETS: dict = {}
 
 
 def _pct(a, b):
@@ -39,7 +41,7 @@ def reproduce_table2(args) -> int:
     rows = []
     for cyc in CYCLES:
         for model in MODELS:
-            prob = load_problem(problems_dir() / f"{cyc}_{model.replace('-', '_')}.yaml", {"solver": preset})
+            prob = load_problem(problems_dir() / f"{cyc}_{model.replace('-', '_')}.yaml", {"solver": preset, **PROBLEM_SETS})
             t0 = time.perf_counter()
             res = solve(prob)
             wall = time.perf_counter() - t0

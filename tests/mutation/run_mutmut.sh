@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# The mutation check of docs/testing.md: mutmut ([tool.mutmut] in pyproject.toml) on a copy of the
+# tree in a temporary folder, so the working tree is never touched.  Not part of CI.
+#
+#   tests/mutation/run_mutmut.sh [WORKDIR] [MUTANT_GLOB ...]
+#
+# WORKDIR (default: a new /tmp/phev_ocp_mutation.XXXXXX) holds a snapshot of the tree and mutmut's
+# state: a second run in the same folder resumes on the same snapshot and only runs unchecked mutants.  MUTANT_GLOBs select mutants, e.g.
+# 'phev_ocp.results.*'; by default the modules of docs/testing.md.  Environment:
+# MUTMUT_WALL (default 40m) caps the wall time, MUTMUT_CHILDREN (default 1) the parallel mutants.
+# The run is niced; the numba kernels run as plain Python (NUMBA_DISABLE_JIT=1) so that mutmut's
+# trampolines can reach inside them, and without a C compiler (the CasADi VM).
+set -uo pipefail
+repo=$(cd "$(dirname "$0")/../.." && pwd)
+work=${1:-$(mktemp -d /tmp/phev_ocp_mutation.XXXXXX)}
+shift || true
+mkdir -p "$work"
+if [ -d "$work/mutants" ]; then
+    echo "resuming the run in $work (its snapshot of the tree is kept; a new folder takes a new one)"
+else
+    for d in phev_ocp tests problems cycles solvers; do
+        cp -r "$repo/$d" "$work/$d"
+    done
+    cp "$repo/pyproject.toml" "$work/"
+    find "$work" -name __pycache__ -type d -prune -exec rm -rf {} +
+    find "$work" \( -name '*.nbi' -o -name '*.nbc' \) -delete
+fi
+mutmut=mutmut
+[ -x "$repo/.venv/bin/mutmut" ] && mutmut="$repo/.venv/bin/mutmut" && export PATH="$repo/.venv/bin:$PATH"
+mutmut=$(command -v "$mutmut") || { echo "mutmut is not installed: pip install -e .[mutation]"; exit 2; }
+if [ $# -eq 0 ]; then
+    set -- 'phev_ocp.models.*' 'phev_ocp.results.*' 'phev_ocp.closed_loop.x_soc_corrected_fuel__mutmut_*' \
+           'phev_ocp.methods.dp.kernels.*' 'phev_ocp.methods.dp.value.*' \
+           'phev_ocp.methods.dp.solver.xǁDPSolverǁ_backward__mutmut_*'
+fi
+cd "$work" || exit 1
+export NUMBA_DISABLE_JIT=1 PHEV_OCP_CACHE="$work/cache" MPLBACKEND=Agg PHEV_OCP_FAST_FIRST=1
+echo "mutation run in $work (log: $work/run.log)"
+# without a C compiler (CC and PATH below) the DP tabulates in the CasADi VM (the same numbers,
+# tests/test_codegen.py), so a mutant of the model does not cost a compilation of the tabulation
+nice -n 19 env CC=no-such-compiler PATH="$(dirname "$mutmut")" "$(command -v timeout)" --signal=INT \
+    "${MUTMUT_WALL:-40m}" "$mutmut" run --max-children "${MUTMUT_CHILDREN:-1}" "$@" > "$work/run.log" 2>&1
+echo "mutmut exit $?"
+"$mutmut" results --all true > "$work/results.txt" 2>/dev/null
+grep -c ': killed' "$work/results.txt" | sed 's/^/killed: /'
+grep -v ': killed' "$work/results.txt"

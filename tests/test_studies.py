@@ -1,0 +1,112 @@
+"""``phev-ocp reproduce`` and ``phev-ocp bench`` end to end on a tiny configuration: each study's
+``PROBLEM_SETS`` hook shortens its runs, ``--out`` points into a temporary folder, and nothing
+is written into docs/ (the studies' default folder)."""
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from phev_ocp.cli import main
+from phev_ocp.errors import project_root
+
+DOCS = project_root() / "docs"
+
+
+STUDY_FILES = ("table2.csv", "table2.md", "nlp_vs_dp.csv", "nlp_vs_dp.md", "bench_dp.json", "bench_nlp.json")
+
+
+def _docs_state():
+    """What the studies would write into docs/ by default (other files there are edited by people)."""
+    return {p: p.stat().st_mtime_ns for p in DOCS.rglob("*") if p.is_file() and p.name in STUDY_FILES}
+
+
+@pytest.fixture
+def docs_untouched():
+    before = _docs_state()
+    yield
+    assert _docs_state() == before, "a study wrote into docs/"
+
+
+def test_reproduce_table2_tiny(tmp_path, monkeypatch, docs_untouched):
+    from phev_ocp.studies import table2
+
+    monkeypatch.setattr(table2, "CYCLES", ("manhattan",))
+    monkeypatch.setattr(table2, "PROBLEM_SETS", {"horizon_steps": 30})
+    out = tmp_path / "t2"
+    assert main(["--quiet", "reproduce", "table2", "--fast", "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["table2.csv", "table2.md"]
+    rows = list(csv.DictReader((out / "table2.csv").open()))
+    assert [(r["cycle"], r["model"], r["status"]) for r in rows] == [("manhattan", "bwd", "ok"),
+                                                                      ("manhattan", "ext-bwd", "ok")]
+    # the table's numbers are the solves' own: the same problem solved directly
+    from phev_ocp.problem import load_problem, problems_dir, solve
+
+    res = solve(load_problem(problems_dir() / "manhattan_ext_bwd.yaml", {"solver": "dp_fast", "horizon_steps": 30}))
+    r = rows[1]
+    assert float(r["fuel_l"]) == pytest.approx(res.summary["fuel_l"], abs=5e-5)
+    assert (int(r["n_engine_on"]), int(r["n_gear_shifts"])) == (res.summary["n_engine_on"], res.summary["n_gear_shifts"])
+    assert float(r["fuel_l"]) > float(rows[0]["fuel_l"]) * (1 - 1e-6)  # EXT-BWD never below BWD
+    assert "manhattan" in (out / "table2.md").read_text()
+
+
+def test_bench_dp_tiny(tmp_path, monkeypatch, docs_untouched, capsys):
+    from phev_ocp.studies import bench_dp
+
+    monkeypatch.setattr(bench_dp, "PROBLEM_SETS", {"horizon_steps": 20})
+    out = tmp_path / "bench"
+    assert main(["--quiet", "bench", "dp", "--fast", "--out", str(out)]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    stored = json.loads((out / "bench_dp.json").read_text())
+    assert printed == stored and stored["preset"] == "dp_fast"
+    for model in ("bwd", "ext-bwd"):
+        run = stored["runs"][model]
+        assert run["status"] == "ok" and run["n_steps"] == 20
+        assert 0 < run["tabulation_s"] < run["wall_s"] and run["recursion_s"] > 0
+        assert run["tabulation_backend"] in ("c-openmp", "c", "casadi-vm")
+
+
+@pytest.fixture
+def tiny_nlp_study(monkeypatch):
+    from phev_ocp.studies import nlp_vs_dp
+
+    monkeypatch.setattr(nlp_vs_dp, "CYCLES", ("manhattan",))
+    monkeypatch.setattr(nlp_vs_dp, "MODELS", (("bwd", "bwd"),))
+    monkeypatch.setattr(nlp_vs_dp, "PROBLEM_SETS", {"horizon_steps": 25})
+    monkeypatch.setitem(nlp_vs_dp.SETTINGS, True, {**nlp_vs_dp.SETTINGS[True], "short_horizons": (6,),
+                                                    "bonmin_time_s": 10.0, "ipopt_wall_s": 20.0,
+                                                    "rounding_attempts": 1})
+
+
+def test_reproduce_nlp_tiny(tmp_path, tiny_nlp_study, docs_untouched):
+    """One full-cycle row (25 steps) and one short horizon (6 steps).  Bonmin raises on the
+    6-step problem ("Uncaught error in Bonmin"): that is a failed row, not a traceback."""
+    out = tmp_path / "nlp"
+    assert main(["--quiet", "reproduce", "nlp", "--fast", "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["nlp_vs_dp.csv", "nlp_vs_dp.md"]
+    rows = list(csv.DictReader((out / "nlp_vs_dp.csv").open()))
+    assert [(r["section"], r["cycle"], r["model"], int(r["n_steps"])) for r in rows] == \
+        [("full", "manhattan", "bwd", 25), ("short", "manhattan", "bwd", 6)]
+    for r in rows:
+        assert (r["dp_status"], r["relaxed_status"], r["rounded_status"]) == ("ok", "ok", "ok")
+        # every method was asked for the DP's own final SoC
+        assert float(r["rounded_soc_final"]) == pytest.approx(float(r["dp_soc_final"]), abs=1e-6)
+    assert rows[1]["bonmin_status"] in ("ok", "failed")
+    if rows[1]["bonmin_status"] == "failed":
+        assert rows[1]["bonmin_detail"].startswith("minlp:")
+
+
+def test_bench_nlp_tiny(tmp_path, tiny_nlp_study, docs_untouched, capsys, monkeypatch):
+    from phev_ocp.studies import nlp_vs_dp
+
+    # hdudds stands still for ~20 steps; with 25 steps the fixed-integer NLP finds no way back to
+    # SoC_f = 0.30 (Infeasible_Problem_Detected), with 40 it does
+    monkeypatch.setattr(nlp_vs_dp, "PROBLEM_SETS", {"horizon_steps": 40})
+    out = tmp_path / "bench"
+    assert main(["--quiet", "bench", "nlp", "--fast", "--out", str(out)]) == 0
+    stored = json.loads((out / "bench_nlp.json").read_text())
+    assert json.loads(capsys.readouterr().out) == stored
+    assert stored["n_steps"] == 40 and stored["status"] == "ok", stored["message"]
+    assert stored["relaxed_return_status"] == "Solve_Succeeded" and stored["rounded_fuel_l"] >= 0
