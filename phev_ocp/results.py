@@ -50,6 +50,9 @@ class Result:
         Solver settings, timings, notices, versions.
     message : str
         Human-readable status detail (why infeasible / failed).
+    extra_csv : dict of str -> str
+        More tables of the run, by file name (e.g. the forward plant's ``trace.csv``): CSV text
+        that :meth:`write` puts into the same folder.
     """
 
     status: str
@@ -60,6 +63,7 @@ class Result:
     summary: dict[str, Any] = field(default_factory=dict)
     metadata: dict[str, Any] = field(default_factory=dict)
     message: str = ""
+    extra_csv: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self):
         if self.status not in STATUSES:
@@ -84,6 +88,10 @@ class Result:
             names = [atomic_write_text(tmp / "result.json", json.dumps(self.to_json_dict(), indent=2) + "\n").name]
             if self.trajectory:
                 names.append(atomic_write_text(tmp / "trajectory.csv", trajectory_csv(self.trajectory)).name)
+            for fname, text in self.extra_csv.items():
+                if Path(fname).name != fname or not fname.endswith(".csv") or fname in names:
+                    raise ValueError(f"extra_csv name {fname!r}: a plain *.csv file name other than {names}")
+                names.append(atomic_write_text(tmp / fname, text).name)
             if plots and self.trajectory:
                 from .plots import plot_result
 
@@ -215,6 +223,17 @@ def result_from_log(log: PlantLog, *, method: str, cycle: str | None = None, sta
         "n_saturated_steps": int(np.sum(c["saturated"])),
         "speed_deficit_kmh": float(info.speed_deficit_kmh),
     }
+    # a plant that cut a traction demand it could not deliver from its state reports the speed
+    # lost in that step (plants/saturation.py); the run's deficit is the larger of it and the cycle's
+    deficit, deficit_step = float(info.speed_deficit_kmh), int(info.worst_deficit_step)
+    if "speed_lag_kmh" in c and n:
+        lag = np.asarray(c["speed_lag_kmh"], dtype=float)
+        n_cut = int(np.sum(np.asarray(c["torque_deficit_nm"]) > 0))
+        if n_cut:
+            summary["n_plant_saturated_steps"] = n_cut
+        if float(lag.max()) > deficit:
+            deficit, deficit_step = float(lag.max()), int(np.argmax(lag))
+        summary["speed_deficit_kmh"] = deficit
     if soc_target is not None:
         summary["soc_target"] = float(soc_target)
     summary.update(summary_extra or {})
@@ -226,13 +245,17 @@ def result_from_log(log: PlantLog, *, method: str, cycle: str | None = None, sta
         message = (message + "; " if message else "") + \
             f"re-simulation violates {name} by {val:.4g} at step {k} ({len(violated)} bounds violated)"
     meta["violated_bounds"] = [{"bound": n_, "worst": w_, "step": k_} for n_, w_, k_ in violated]
-    if info.speed_deficit_kmh > info.speed_deficit_tol_kmh and status == "ok":
+    if deficit > info.speed_deficit_tol_kmh and status == "ok":
         # the plant could not follow the cycle: saturation within the tolerance is a notice,
         # beyond it the run did not drive the cycle it was asked to
         status = "infeasible"
         message = (message + "; " if message else "") + (
-            f"the powertrain cannot drive this cycle: the speed lags it by {info.speed_deficit_kmh:.3g} km/h "
-            f"at step {info.worst_deficit_step} (max_speed_deficit_kmh = {info.speed_deficit_tol_kmh:g})")
+            f"the powertrain cannot drive this cycle: the speed lags it by {deficit:.3g} km/h "
+            f"at step {deficit_step} (max_speed_deficit_kmh = {info.speed_deficit_tol_kmh:g})")
+    if status == "ok" and n and not (np.all(np.isfinite(fuel_kg)) and np.all(np.isfinite(c["soc_next"]))):
+        status = "infeasible"
+        k = int(np.argmin(np.isfinite(fuel_kg) & np.isfinite(c["soc_next"])))
+        message = (message + "; " if message else "") + f"the plant reports a non-finite fuel or SoC at step {k}"
     return Result(status=status, method=method, model=info.name, cycle=info.cycle if cycle is None else cycle,
                   trajectory=traj, summary=summary, metadata=meta, message=message)
 

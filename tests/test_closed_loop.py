@@ -63,6 +63,8 @@ def test_closed_loop_log_equals_the_open_loop_rollout(cycle, kind, ctrl_cls, sta
     np.testing.assert_array_equal(t["gear"], again.trajectory["gear"])
     for key, val in again.summary.items():
         assert loop.summary[key] == pytest.approx(val, rel=1e-9, abs=1e-9), key
+    # no step was cut by the plant here (a cut step's brake control is not in U)
+    assert "n_plant_saturated_steps" not in loop.summary
     assert set(loop.summary) - set(again.summary) == {"n_violating_steps"}
     assert (loop.status, loop.metadata["violated_bounds"]) == (again.status, again.metadata["violated_bounds"])
 

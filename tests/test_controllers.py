@@ -327,7 +327,7 @@ def test_simulate_cli(tmp_path, strategy):
     rc = main(["--quiet", "simulate", "--strategy", strategy, "--model", "ext-bwd", "--cycle", str(cyc),
                "--out", str(out), "--no-plots"])
     d = json.loads((out / "result.json").read_text())
-    assert rc == (0 if d["status"] == "ok" else 1)
+    assert rc == 0 and d["status"] == "ok", d.get("message")  # feasible by construction (issue 24)
     assert d["method"] == strategy and d["model"] == "ext-bwd" and d["n_steps"] == 200
     header = (out / "trajectory.csv").read_text().splitlines()[0].split(",")
     for col in ("time_s", "soc", "gear", "engine_on", "fuel_g", "p_dyn_loss_kw", "r_c"):

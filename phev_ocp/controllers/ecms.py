@@ -29,6 +29,15 @@ opens the torque window to ``[P_off/omega_e, tau_e,max(omega_e)]`` (free 2-D sea
 and torque); ``w(2 e_w) = 0.018`` and ``w(3 e_w) = 1e-4`` shrink it onto the RB point
 ``tau* = P_e*/omega_e`` of each gear (1-D search along ``P_e* = const``).  Gaussian because it is
 smooth, even in ``e`` and has no parameter besides its width.
+
+Feasibility and adaptation
+--------------------------
+Every action applied meets the bounds of the plant's model from the plant's state
+(:meth:`EcmsController.bind_plant`, :mod:`.feasibility`); a surge in the preview that electric
+drive cannot serve makes the controller hold a gear or start the engine early; where nothing
+delivers the demand the plant cuts it (:mod:`phev_ocp.plants.saturation`).  ``adaptation: pi``
+replaces the proportional SoC controller by the A-ECMS PI of :mod:`.adaptation`.  A ``preset``
+(:mod:`.presets`) fills in options written by ``phev-ocp calibrate ecms`` (:mod:`.calibration`).
 """
 from __future__ import annotations
 
@@ -41,9 +50,11 @@ from ..errors import InputError
 from ..plants.base import Packer
 from ..registry import CONTROLLERS
 from .base import Action, Preview, State, model_p_vector, validate_options
+from .adaptation import PiAdaptation, PiGains
 from .candidates import candidate_grid
+from .feasibility import BoundsCheck, SurgeCheck, delivery_violation, soc_window_violation
 from .rule_based import (RuleBasedParams, battery_power_demand, engine_power_demand, engine_request,
-                         propulsion_demand, soc_error)
+                         propulsion_demand, rb_params, soc_error)
 
 _MODELS: dict = {}
 
@@ -63,6 +74,23 @@ COMMON_SPEC = {
                 "e.g. {rc_scale: 0}", None),
     "feasibility_tol": (1e-6, float, "a non-negative tolerance on the model margins", lambda v: v >= 0),
     "soc_error_limit": (None, float, "a positive SoC error at which P_batt* saturates (default: none)", _pos),
+    "k_soc_w": (None, float, "a positive SoC controller gain K_SoC in W per unit SoC (default control.k_soc_w)",
+                _pos),
+    "p_on_w": (None, float, "a positive engine-on threshold P_on in W (default control.p_on_w)", _pos),
+    "p_off_w": (None, float, "a non-negative engine-off threshold P_off in W, below P_on (default control.p_off_w)",
+                lambda v: v >= 0),
+    "anticipation_steps": (2, int, "a whole number 0..10 of preview steps checked for a surge only a running "
+                           "engine can serve", lambda v: 0 <= v <= 10),
+    "adaptation": ("none", ("none", "pi"), "none (the paper's proportional SoC controller) or pi (A-ECMS: "
+                   "PI on the SoC error, adaptive equivalence factor)", None),
+    "adapt_ti_s": (150.0, float, "a positive integral time T_i of the PI adaptation in s", _pos),
+    "adapt_k_s": (10.0, float, "a non-negative gain of the equivalence-factor multiplier, 1 per unit SoC",
+                  lambda v: v >= 0),
+    "adapt_s_min": (0.5, float, "a positive lower limit of the equivalence-factor multiplier", _pos),
+    "adapt_s_max": (2.0, float, "an upper limit of the equivalence-factor multiplier, >= 1", lambda v: v >= 1),
+    "adapt_integral_limit": (0.05, float, "a positive bound of the integral's share of the PI signal, SoC", _pos),
+    "preset": (None, str, "a controller preset: a name in controllers/ or a YAML path (phev-ocp calibrate)",
+               None),
 }
 GSD_SPEC = {
     "t_th_s": (5.0, float, "a positive time threshold of eq. 11 in s", _pos),
@@ -151,14 +179,23 @@ class EcmsController:
                  model=None):
         from ..params import load_params
 
+        from .presets import with_preset
+
         spec = dict(COMMON_SPEC, **(GSD_SPEC if self.gsd else {}))
-        self.options = validate_options(source, self.name, options, spec)
+        self.options = validate_options(source, self.name, with_preset(self.name, options, source), spec)
         self.params = params if params is not None else load_params()
         if model is not None and model.name != self.model_kind:
             raise InputError(source, f"{self.name}.model", model.name, self.model_kind)
         self.model = model if model is not None else controller_model(self.model_kind, self.params)
-        self.rb = RuleBasedParams.from_params(self.params)
         o = self.options
+        self.rb = rb_params(self.params, o, source, self.name)
+        self.adaptation = None
+        if o["adaptation"] == "pi":
+            if o["adapt_s_min"] > 1.0:
+                raise InputError(source, f"{self.name}.adapt_s_min", o["adapt_s_min"], "a positive limit <= 1")
+            self.adaptation = PiAdaptation(PiGains(ti_s=o["adapt_ti_s"], k_s=o["adapt_k_s"], s_min=o["adapt_s_min"],
+                                                   s_max=o["adapt_s_max"],
+                                                   integral_limit=o["adapt_integral_limit"]))
         self.w_width = o["w_width"] if o["w_width"] is not None else self.rb.delta_soc
         a_ek = o["a_ek_g_per_kwh"] if o["a_ek_g_per_kwh"] is not None else self.params.engine.mean_bsfc_g_per_kwh
         self.a_ek_kg_per_j = float(a_ek) * 1e-3 / 3.6e6
@@ -167,6 +204,8 @@ class EcmsController:
         self.n = self.model.n_gears
         self._gear = self.grid.gear
         self._pack = Packer(self.model.encoder)
+        self.horizon = 1 + o["anticipation_steps"]
+        self.bind_plant(None)
         self.reset(None)
 
     @property
@@ -174,9 +213,25 @@ class EcmsController:
         return self.model.dt_s
 
     def reset(self, initial_state: State | None) -> None:
-        """Start a run: no shift applied yet (the time since the last shift is infinite); the
-        initial state's gear counts as held for ever."""
+        """Start a run: no shift applied yet (the time since the last shift is infinite; the
+        initial state's gear counts as held for ever) and the PI adaptation's integral at 0."""
         self.last_shift_s = -math.inf
+        if getattr(self, "adaptation", None) is not None:
+            self.adaptation.reset()
+
+    def bind_plant(self, plant) -> None:
+        """Check actions against the bounds of ``plant``'s model (a backward plant's ``model`` and
+        ``p``) where it differs from the controller's own; None: the controller's model only.
+        :func:`phev_ocp.closed_loop.simulate` binds the plant it runs."""
+        model = getattr(plant, "model", None)
+        p = getattr(plant, "p", None)
+        if not (hasattr(model, "step") and hasattr(model, "encoder")):
+            model = None  # a plant without a backward model (the forward plant): the controller's own bounds
+        same = model is None or (model is self.model and p is not None and np.array_equal(p, self.p))
+        self._bounds = None if same else BoundsCheck(model, p, self.grid.n_columns)
+        bm, bp = (self.model, self.p) if same else (model, p)
+        n = self.options.get("anticipation_steps", 0)
+        self._surge = SurgeCheck(bm, bp, n, self.options["feasibility_tol"]) if n else None
 
     def time_since_shift(self, preview: Preview) -> float:
         """``t_sh`` of eq. 11: from the start of the step in which the last shift was applied."""
@@ -191,15 +246,16 @@ class EcmsController:
         """The controller model's ``x`` of the plant's state (BWD keeps only the SoC)."""
         return self._pack.x(state)
 
-    def equivalent_fuel(self, cand: dict) -> np.ndarray:
-        """Eq. 8 for every candidate column [kg/s]."""
+    def equivalent_fuel(self, cand: dict, a_ek_kg_per_j: float | None = None) -> np.ndarray:
+        """Eq. 8 for every candidate column [kg/s], with ``A_ek`` [kg/J] (default: the constant one;
+        the PI adaptation passes its adapted value)."""
         p_b = cand["p_batt_w"]
         chem = cand["u_oc_v"] * cand["battery_current_a"]
         safe = np.abs(p_b) > 1e-9
         eta_d = np.where(safe & (p_b > 0), p_b / np.where(safe, chem, 1.0), 1.0)
         eta_c = np.where(safe & (p_b <= 0), chem / np.where(safe, p_b, 1.0), 1.0)
-        m_batt = np.where(p_b > 0, self.a_ek_kg_per_j * p_b / np.where(eta_d > 0, eta_d, 1.0),
-                          self.a_ek_kg_per_j * eta_c * p_b)
+        a_ek = self.a_ek_kg_per_j if a_ek_kg_per_j is None else float(a_ek_kg_per_j)
+        m_batt = np.where(p_b > 0, a_ek * p_b / np.where(eta_d > 0, eta_d, 1.0), a_ek * eta_c * p_b)
         return cand["fuel_kg"] / self.dt_s + m_batt
 
     def electric_cost(self, cand: dict) -> np.ndarray:
@@ -217,14 +273,18 @@ class EcmsController:
     def evaluate(self, state: State, preview: Preview) -> dict:
         """All candidates of this step in one call, with RB quantities, feasibility and costs."""
         e = soc_error(self.options["soc_reference"], state.soc)
-        pbs = battery_power_demand(self.rb, e, self.options["soc_error_limit"])
+        u_pi, s_eq = e, 1.0
+        if self.adaptation is not None:  # the PI's state advances in step(), not here
+            u_pi = self.adaptation.signal(e)
+            s_eq = self.adaptation.multiplier(u_pi)
+        pbs = battery_power_demand(self.rb, u_pi, self.options["soc_error_limit"])
         w = self.weight(e)
         cand = self.grid(self.state_vector(state), preview.current, self.p, pbs, w, self.rb.p_off_w)
         tol = self.options["feasibility_tol"]
         cand["feasible"] = np.all(cand["margins"] >= -tol, axis=0)
         cand["gear"] = self._gear
         cand["engine_on"] = self.grid.engine_on
-        cand["e_soc"], cand["p_batt_star_w"], cand["w"] = e, pbs, w
+        cand["e_soc"], cand["p_batt_star_w"], cand["w"], cand["a_ek_multiplier"] = e, pbs, w, s_eq
         off, on = self.grid.engine_off, self.grid.engine_on_columns
         usable = self.grid.engine_off_speed_ok(cand["margins"])
         cand["p_d_rb_w"] = propulsion_demand(cand["p_d_w"], usable, state.gear_prev)
@@ -233,12 +293,17 @@ class EcmsController:
         mode = self.options.get("gsd_negative_cost", "sign-aware")
         cost = np.empty(self._gear.size)
         cost[off] = apply_discount(self.electric_cost(cand)[off], rf[off], mode)
-        cost[on] = apply_discount(self.equivalent_fuel(cand)[on], rf[on], mode)
+        cost[on] = apply_discount(self.equivalent_fuel(cand, self.a_ek_kg_per_j * s_eq)[on], rf[on], mode)
         cand["cost"] = cost
         return cand
 
     def step(self, state: State, preview: Preview) -> Action:
-        """Decide ``(tau_eR, engine_on, gear)`` for step ``preview.k``."""
+        """Decide ``(tau_eR, engine_on, gear)`` for step ``preview.k``.
+
+        The RB layer asks for an engine status; a surge in the preview that only a running
+        engine can serve keeps or starts the engine now; the action applied is the cheapest
+        candidate that meets every bound of the plant's model from the plant's state
+        (:meth:`_choose`)."""
         c = self.evaluate(state, preview)
         off, on = self.grid.engine_off, self.grid.engine_on_columns
         feas = c["feasible"]
@@ -246,10 +311,27 @@ class EcmsController:
         en = engine_request(self.rb, c["p_e_star_w"], state.engine_on_prev, electric_ok)
         if en and not feas[on].any() and electric_ok:
             en = 0  # the engine cannot run at this speed in any gear (below idle)
-        cols = np.arange(c["cost"].size)[on if en else off]
-        a = self._pick(c, cols, en, info={"p_e_star_w": c["p_e_star_w"], "w": c["w"],
-                                          "p_batt_star_w": c["p_batt_star_w"]})
-        return self._applied(a, state, preview)
+        all_cols = np.arange(c["cost"].size)
+        plan = None
+        if self._surge is not None and preview.v.shape[1] > 1:  # a one-step preview shows no surge
+            ahead = preview.v[:, 1:]
+            if ahead.shape[1] < self._surge.n_steps:  # a shorter preview than asked: repeat its last step
+                ahead = ahead[:, np.minimum(np.arange(self._surge.n_steps), ahead.shape[1] - 1)]
+            plan = self._surge.plan(state.soc, ahead[:, :self._surge.n_steps])
+        held = ()
+        if plan is not None:
+            j, start_ok, run_ok = plan
+            if not start_ok.any() and run_ok.any() and feas[on].any():
+                en = 1  # only a running engine serves the surge: keep it on or start it now
+            if j == 1:  # hold a gear from which the next step is served without a shift
+                ok = np.where(self.grid.engine_on == 1, run_ok[self._gear - 1], start_ok[self._gear - 1])
+                held = (all_cols[on][ok[on]] if en else all_cols[off][ok[off]],)
+        info = {"p_e_star_w": c["p_e_star_w"], "w": c["w"], "p_batt_star_w": c["p_batt_star_w"],
+                "a_ek_multiplier": c["a_ek_multiplier"], "surge_ahead": 0 if plan is None else plan[0]}
+        first, second = (all_cols[on], all_cols[off]) if en else (all_cols[off], all_cols[on])
+        if self.adaptation is not None:
+            self.adaptation.update(c["e_soc"], self.dt_s)
+        return self._applied(self._choose(c, state, preview, held + (first, second), info), state, preview)
 
     def _applied(self, action: Action, state: State, preview: Preview) -> Action:
         """Keep the time of a shift ``action`` makes (the GSD timer), and return it."""
@@ -257,19 +339,48 @@ class EcmsController:
             self.last_shift_s = preview.time_s
         return action
 
-    def _pick(self, c: dict, cols: np.ndarray, en: int, info: dict) -> Action:
-        feas = c["feasible"][cols]
-        if feas.any():
-            sub = cols[feas]
-            j = int(sub[np.argmin(c["cost"][sub])])
-            mode = "ecms" if c["engine_on"][j] else "electric"
-        else:
-            viol = np.sum(np.maximum(-c["margins"][:, cols], 0.0), axis=0)
-            j = int(cols[np.argmin(viol)])
-            mode = "fallback"
-        info = dict(info, n_feasible=int(feas.sum()))
+    def _action(self, c: dict, j: int, mode: str, info: dict) -> Action:
         return Action(tau_eR_nm=float(c["tau_eR_nm"][j]), engine_on=int(c["engine_on"][j]),
                       gear=int(c["gear"][j]), cost=float(c["cost"][j]), mode=mode, info=info)
+
+    def _choose(self, c: dict, state: State, preview: Preview, groups, info: dict) -> Action:
+        """The cheapest candidate of the first group (column indices) that has one meeting every
+        bound, the controller model's and (where bound, :meth:`bind_plant`) the plant's.  When no
+        candidate of any group does, the one that violates the delivery bounds least, among those
+        whose speeds the plant can run (``mode = "saturate"``): the plant then delivers what it
+        can (:mod:`phev_ocp.plants.saturation`)."""
+        feas = c["feasible"]
+        info = dict(info, n_feasible=int(feas.sum()))
+        plant_m = None
+        chk = self._bounds.at(preview.current) if self._bounds is not None else None
+        for cols in groups:
+            sub = cols[feas[cols]]
+            if sub.size == 0:
+                continue
+            j = int(sub[np.argmin(c["cost"][sub])])
+            mode = "ecms" if c["engine_on"][j] else "electric"
+            if chk is None or np.all(chk.margins_one(state, self._action(c, j, mode, info))
+                                     >= -self.options["feasibility_tol"]):
+                return self._action(c, j, mode, info)
+            if plant_m is None:
+                plant_m = chk.margins_many(state, c["tau_eR_nm"], c["engine_on"], c["gear"])
+                feas = feas & np.all(plant_m >= -self.options["feasibility_tol"], axis=0)
+            sub = cols[feas[cols]]
+            if sub.size:
+                j = int(sub[np.argmin(c["cost"][sub])])
+                return self._action(c, j, "ecms" if c["engine_on"][j] else "electric",
+                                    dict(info, plant_bound=True))
+        m = plant_m if plant_m is not None else (
+            chk.margins_many(state, c["tau_eR_nm"], c["engine_on"], c["gear"]) if chk is not None else c["margins"])
+        cols = np.concatenate(groups)
+        viol = delivery_violation(m[:, cols], self.options["feasibility_tol"])
+        # among the least delivery-violating (the plant cuts the rest), the one nearest the SoC
+        # window, then the cheapest: at the window's edge every discharging candidate violates it
+        near = cols[viol <= np.min(viol) + 1e-9]
+        soc_viol = soc_window_violation(m[:, near])
+        near = near[soc_viol <= np.min(soc_viol) + 1e-12]
+        j = int(near[np.argmin(c["cost"][near])])
+        return self._action(c, j, "saturate", info)
 
 
 @CONTROLLERS.register("rb-ecms")
@@ -362,6 +473,8 @@ class EcmsDpLambda(EcmsController):
         self.n = self.model.n_gears
         self._gear = self.grid.gear
         self._pack = Packer(self.model.encoder)
+        self.adaptation = None
+        self.bind_plant(None)
         self.reset(None)
         lam = o["lambda_kg"]
         self.lambda_kg = None if lam is None else np.asarray(lam, dtype=float)
@@ -424,7 +537,8 @@ class EcmsDpLambda(EcmsController):
     def step(self, state: State, preview: Preview) -> Action:
         c = self.evaluate(state, preview)
         cols = np.arange(c["cost"].size)
-        return self._applied(self._pick(c, cols, 1, info={"lambda_kg": c["lambda_kg"]}), state, preview)
+        return self._applied(self._choose(c, state, preview, (cols,), {"lambda_kg": c["lambda_kg"]}), state,
+                             preview)
 
 
 def dp_lambda_along_path(result, value_function, model) -> np.ndarray:

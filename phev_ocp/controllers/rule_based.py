@@ -40,6 +40,19 @@ class RuleBasedParams:
                    delta_soc=float(c.delta_soc_fraction))
 
 
+def rb_params(params, options, source: str = "options", name: str = "controller") -> RuleBasedParams:
+    """The RB parameters of ``params.control`` with the controller options ``k_soc_w``,
+    ``p_on_w``, ``p_off_w`` in their place where set (``P_off < P_on`` checked)."""
+    from ..errors import InputError
+
+    rb = RuleBasedParams.from_params(params)
+    vals = {k: float(options[k]) if options.get(k) is not None else getattr(rb, k)
+            for k in ("p_on_w", "p_off_w", "k_soc_w")}
+    if not vals["p_off_w"] < vals["p_on_w"]:
+        raise InputError(source, f"{name}.p_off_w", vals["p_off_w"], f"a threshold below P_on = {vals['p_on_w']:g} W")
+    return RuleBasedParams(delta_soc=rb.delta_soc, **vals)
+
+
 def soc_error(soc_reference: float, soc: float) -> float:
     """``e_SoC = SoC_R - SoC`` (positive: the battery is below its reference)."""
     return float(soc_reference) - float(soc)

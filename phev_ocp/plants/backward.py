@@ -3,9 +3,11 @@ external inputs.
 
 Each step evaluates ``model.step`` at the plant's state, the applied action and the step's
 ``v_k``, and reports every named output of ``step`` (``REPORTED`` and the rest), its margins and
-whether the cycle's demand was saturated in that step.  A violated margin is recorded as it is:
-the backward model still computes the step (the M/G torque is what the balance asks for), and the
-log says which bound did not hold.
+whether the cycle's demand was saturated in that step.  Where the action cannot deliver a
+traction demand within the delivery bounds, the plant delivers what it can: the wheel torque is
+cut through the model's brake control and the step is reported as saturated, with its torque
+deficit and speed lag (:mod:`.saturation`).  Any other violated margin (the SoC window, a speed
+bound) is recorded as it is, and the log says which bound did not hold.
 
 :meth:`BackwardPlant.replay` runs a whole open-loop control sequence in one ``mapaccum`` call
 (:func:`rollout`) and gives the same log as stepping it, to round-off.
@@ -18,6 +20,7 @@ import numpy as np
 from ..errors import InputError
 from ..models.signature import MARGIN_NAMES
 from .base import Action, Packer, PlantInfo, PlantLog, State, StepReport
+from .saturation import deliverable_fraction, delivery_ok, speed_lag_mps
 
 
 class BackwardPlant:
@@ -51,6 +54,9 @@ class BackwardPlant:
         self._i_scalars = np.concatenate([np.arange(rows[name].start, rows[name].stop) for name in self._scalars])
         self._margin_rows = rows["margins"]
         self._soc_next_row = rows["x_next"].start + enc.x_rows["soc"].start
+        self._brake_row = enc.u_rows["brake_w_nm"].start
+        #: a delivery margin below -saturation_tol makes the plant cut the traction demand
+        self.saturation_tol = 1e-6
 
     def reset(self, initial_state: State) -> State:
         """The state at the start of step 0 (``soc`` in (0, 1), a valid gear)."""
@@ -65,15 +71,34 @@ class BackwardPlant:
 
     def advance(self, state: State, action: Action, k: int) -> StepReport:
         """One ``model.step`` from ``state`` with ``action`` and ``v_k``."""
-        out = np.asarray(self._flat(self._pack.x(state), self._pack.u(action), self.inputs.v[:, k], self.p)).ravel()
+        x, u, v = self._pack.x(state), self._pack.u(action), self.inputs.v[:, k]
+        out = np.asarray(self._flat(x, u, v, self.p)).ravel()
+        cut = self._traction_cut(x, u, v, out)
+        if cut is not None:  # the action cannot deliver the demand: deliver what it can
+            u[self._brake_row] = -(1.0 - cut) * v[0]
+            out = np.asarray(self._flat(x, u, v, self.p)).ravel()
         values = dict(zip(self._scalars, out[self._i_scalars].tolist()))
         soc_next = float(out[self._soc_next_row])
         values.update(self._step_inputs(k), soc=float(state.soc), soc_next=soc_next,
                       tau_eR_nm=float(action.tau_eR_nm), engine_on=float(action.engine_on),
-                      gear=int(action.gear))
+                      gear=int(action.gear), **self._cut_report(cut, v, k))
         # eq. 34: the applied mode is the next step's previous mode (EXT-BWD's x_next holds it)
         nxt = State(soc_next, int(action.engine_on), int(action.gear))
         return StepReport(state=nxt, values=values, margins=out[self._margin_rows])
+
+    def _traction_cut(self, x, u, v, out) -> float | None:
+        """The fraction of a traction demand the action delivers, when it cannot deliver all of
+        it within the delivery bounds (:mod:`.saturation`); None when nothing is cut."""
+        if v[0] <= 0 or delivery_ok(out[self._margin_rows], self.saturation_tol)[0]:
+            return None
+        return deliverable_fraction(self.model, x, u, v, self.p, self.saturation_tol)
+
+    def _cut_report(self, cut, v, k) -> dict:
+        if cut is None or cut >= 1.0:
+            return {"torque_deficit_nm": 0.0, "speed_lag_kmh": 0.0}
+        deficit = (1.0 - cut) * float(v[0])
+        return {"saturated": True, "wheel_torque_nm": float(v[0]) - deficit, "torque_deficit_nm": deficit,
+                "speed_lag_kmh": 3.6 * speed_lag_mps(self.model, self.inputs, k, deficit)}
 
     def replay(self, initial_state: State, U: np.ndarray) -> PlantLog:
         """The log of the open-loop controls ``U`` (``nu x n``, columns of ``model.encoder.u``,
@@ -89,10 +114,23 @@ class BackwardPlant:
         cols = {name: sim[name] for name in self._outputs if name not in ("x_next", "margins")}
         cols.update(self._step_inputs(slice(0, n)), soc=soc, soc_next=np.append(soc[1:], soc_final),
                     tau_eR_nm=dec["tau_eR_nm"], engine_on=dec["engine_on"], gear=dec["gear"])
+        cols.update(self._replayed_cuts(U, n))
         final = state if n == 0 else State(soc_final, int(np.rint(dec["engine_on"][-1])), int(dec["gear"][-1]))
         log = PlantLog(self.info, state)
         log.extend(cols, sim["margins"], final)
         return log
+
+    def _replayed_cuts(self, U: np.ndarray, n: int) -> dict:
+        """The traction cuts that ``U``'s brake row carries (what :meth:`advance` reports when it
+        cuts): the same columns as a stepped log."""
+        tau_w = self.inputs.v[0, :n]
+        brake = U[self._brake_row, :n]
+        deficit = np.where(tau_w > 0, np.clip(-brake, 0.0, np.maximum(tau_w, 0.0)), 0.0)
+        lag = np.zeros(n)
+        for k in np.flatnonzero(deficit > 0):
+            lag[k] = 3.6 * speed_lag_mps(self.model, self.inputs, int(k), float(deficit[k]))
+        return {"torque_deficit_nm": deficit, "speed_lag_kmh": lag, "wheel_torque_nm": tau_w - deficit,
+                "saturated": np.asarray(self.inputs.saturated[:n], dtype=bool) | (deficit > 0)}
 
     def _step_inputs(self, k) -> dict:
         inp = self.inputs

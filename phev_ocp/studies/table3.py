@@ -2,14 +2,19 @@
 
 For every built-in cycle (``problems/<cycle>_ext_bwd.yaml``):
 
-1. closed-loop runs of the three strategies from the problem's initial state (SoC_R = SoC_0);
+1. closed-loop runs of the three strategies from the problem's initial state (SoC_R = SoC_0), of
+   their A-ECMS variants (``adaptation: pi``, default parameters) and, when the preset
+   ``solvers/controllers/rb-ecms-ext_hdudds.yaml`` exists (``phev-ocp calibrate ecms --cycle hdudds
+   --strategy rb-ecms-ext``), of RB+ECMS-EXT with it (fitted on hdudds, cross-validated on the
+   others); every row also on the BWD plant (status, bounds, saturation);
 2. eq. 41 SoC-corrected fuel of each strategy (regression over SoC_R + {-0.04 .. +0.04});
 3. a DP sweep over SoC_f covering the strategies' final SoCs (0.01 steps, always including the
    CS target), the DP optimum ``V_f*`` linearly interpolated at each strategy's own SoC(t_f)
    (paper sec. 6), and the excess ``V_f / V_f*(SoC(t_f)) - 1``;
 4. ECMS with ``lambda(t) = dV/dSoC`` along the DP path at SoC_f = SoC_0 (``ecms-dp-lambda``).
 
-Writes ``docs/results/table3.md``, ``table3.csv`` and ``table3.json``.  ``--fast`` uses the
+Writes ``docs/results/table3.md``, ``table3.csv``, ``table3.json`` and ``table3_soc.png`` (SoC(t)
+of every row, adaptive against proportional).  ``--fast`` uses the
 ``dp_fast`` preset, otherwise ``dp_paper``.
 """
 from __future__ import annotations
@@ -25,6 +30,13 @@ from ..registry import REPRODUCE
 
 STRATEGIES = (("rb-ecms", "RB+ECMS, w/o GSD"), ("rb-ecms-gsd", "RB+ECMS, w/GSD"),
               ("rb-ecms-ext", "RB+ECMS-EXT"))
+#: the adaptive variants (A-ECMS, controllers/adaptation.py), default parameters: (row key,
+#: strategy, label, options)
+ADAPTIVE = (("rb-ecms-pi", "rb-ecms", "RB+ECMS, w/o GSD, A-ECMS (PI)", {"adaptation": "pi"}),
+            ("rb-ecms-gsd-pi", "rb-ecms-gsd", "RB+ECMS, w/GSD, A-ECMS (PI)", {"adaptation": "pi"}),
+            ("rb-ecms-ext-pi", "rb-ecms-ext", "RB+ECMS-EXT, A-ECMS (PI)", {"adaptation": "pi"}))
+#: the calibrated preset (phev-ocp calibrate ecms --cycle hdudds --strategy rb-ecms-ext), when present
+CALIBRATED = ("rb-ecms-ext-cal", "rb-ecms-ext", "RB+ECMS-EXT, A-ECMS calibrated on hdudds", "rb-ecms-ext_hdudds")
 
 # Paper Table 3 (EXT-BWD plant): V_f [L] (excess), SoC(t_f) [%], N_e, N_g (change vs w/o GSD).
 PAPER_TABLE3 = {
@@ -91,21 +103,25 @@ def reproduce_table3(args) -> int:
         plant, start = BackwardPlant(model, inputs), model.encoder.state_of(prob.x0())
         soc_r = prob.soc_initial
         rows = []
-        for name, label in STRATEGIES:
+        for key, name, label, opts in _variants():
             cls = CONTROLLERS.get(name)
             shared = model if cls.model_kind == model.name else None
 
-            def make(sr, cls=cls, shared=shared):
-                return cls(params=model.params, options={"soc_reference": sr}, model=shared)
+            def make(sr, cls=cls, shared=shared, opts=opts):
+                return cls(params=model.params, options={**opts, "soc_reference": sr}, model=shared)
 
-            res = simulate(make(soc_r), plant, start, method=name, soc_target=soc_r, desc=f"{cyc} {name}")
+            res = simulate(make(soc_r), plant, start, method=name, soc_target=soc_r, desc=f"{cyc} {key}")
             corr = soc_corrected_fuel(make, plant, start, soc_r, res)
             s = res.summary
-            rows.append({"strategy": name, "label": label, "status": res.status, "fuel_l": s["fuel_l"],
+            rows.append({"strategy": key, "label": label, "status": res.status, "fuel_l": s["fuel_l"],
                          "soc_final": s["soc_final"], "n_engine_on": s["n_engine_on"],
                          "n_gear_shifts": s["n_gear_shifts"], "n_violating_steps": s["n_violating_steps"],
+                         "n_saturated_steps": s["n_saturated_steps"],
+                         "n_plant_saturated_steps": s.get("n_plant_saturated_steps", 0),
+                         "speed_deficit_kmh": s["speed_deficit_kmh"],
                          "fuel_corr_l": corr["fuel_corr_l"], "delta_v_f_l": corr["fuel_corr_delta_v_f_l"],
-                         "step_ms_median": res.metadata["step_time_ms_median"]})
+                         "step_ms_median": res.metadata["step_time_ms_median"],
+                         "soc_t": res.trajectory["soc"].tolist(), "time_s": res.trajectory["time_s"].tolist()})
         targets = sweep_targets([r["soc_final"] for r in rows], prob.soc_final)
         solver = make_solver(prob)
         penalty_solver = None
@@ -159,6 +175,7 @@ def reproduce_table3(args) -> int:
         base_ng = rows[0]["n_gear_shifts"]
         for r in rows:
             r["n_g_change_pct"] = 100.0 * (r["n_gear_shifts"] / base_ng - 1.0) if base_ng else float("nan")
+        bwd_rows = _bwd_plant_check(cyc, soc_r)
         lam_rows = []
         for at, lam_ctrl in lam_ctrls:
             lres = simulate(lam_ctrl, plant, start, method="ecms-dp-lambda", soc_target=soc_r,
@@ -170,18 +187,95 @@ def reproduce_table3(args) -> int:
                              "status": lres.status, "fuel_l": s["fuel_l"], "soc_final": s["soc_final"],
                              "n_engine_on": s["n_engine_on"], "n_gear_shifts": s["n_gear_shifts"],
                              "n_violating_steps": s["n_violating_steps"], "dp_fuel_at_soc_l": opt,
+                             "n_saturated_steps": s["n_saturated_steps"],
+                             "n_plant_saturated_steps": s.get("n_plant_saturated_steps", 0),
                              "dp_extrapolated": extrap,
                              "excess_pct": 100.0 * (s["fuel_l"] / opt - 1.0) if math.isfinite(opt) else float("nan")})
         dp30 = next((d for d in dp_runs if abs(d["soc_f_target"] - prob.soc_final) < 1e-9), None)
         report["cycles"][cyc] = {"strategies": rows, "dp_sweep": dp_runs, "ecms_dp_lambda": lam_rows,
+                                 "bwd_plant": bwd_rows,
                                  "dp_at_target": dp30, "n_steps": inputs.n_steps,
                                  "n_saturated_steps": inputs.n_saturated}
     report["wall_s"] = time.perf_counter() - t_start
+    _plot_soc(report, out / "table3_soc.png")
+    for c in report["cycles"].values():
+        for r in c["strategies"]:
+            r.pop("soc_t", None)
+            r.pop("time_s", None)
     atomic_write_text(out / "table3.json", json.dumps(_clean(report), indent=2) + "\n")
     atomic_write_text(out / "table3.csv", _csv(report))
     atomic_write_text(out / "table3.md", _markdown(report))
     print((out / "table3.md").read_text())
     return 0
+
+
+def _variants():
+    """(row key, strategy, label, options) of every closed-loop row of the table."""
+    from ..controllers.presets import preset_path
+
+    rows = [(name, name, label, {}) for name, label in STRATEGIES] + list(ADAPTIVE)
+    key, name, label, preset = CALIBRATED
+    if preset_path(preset).is_file():
+        rows.append((key, name, label, {"preset": preset}))
+    return rows
+
+
+def _bwd_plant_check(cyc: str, soc_r: float) -> list[dict]:
+    """Every closed-loop row on the BWD plant too (status, bounds, saturation, SoC(t_f), fuel)."""
+    from ..closed_loop import simulate
+    from ..problem import load_problem
+    from ..errors import project_root
+    from ..plants.backward import BackwardPlant
+    from ..registry import CONTROLLERS
+
+    prob = load_problem(project_root() / "problems" / f"{cyc}_bwd.yaml", {"solver": "dp_fast"})
+    model = prob.model
+    plant, start = BackwardPlant(model, prob.inputs), model.encoder.state_of(prob.x0())
+    out = []
+    for key, name, label, opts in _variants():
+        cls = CONTROLLERS.get(name)
+        ctrl = cls(params=model.params, options={**opts, "soc_reference": soc_r},
+                   model=model if cls.model_kind == model.name else None)
+        r = simulate(ctrl, plant, start, method=name, soc_target=soc_r, desc=f"{cyc} {key} (BWD plant)")
+        s = r.summary
+        out.append({"strategy": key, "label": label, "status": r.status, "fuel_l": s["fuel_l"],
+                    "soc_final": s["soc_final"], "n_violating_steps": s["n_violating_steps"],
+                    "n_saturated_steps": s["n_saturated_steps"],
+                    "n_plant_saturated_steps": s.get("n_plant_saturated_steps", 0),
+                    "speed_deficit_kmh": s["speed_deficit_kmh"]})
+    return out
+
+
+def _plot_soc(report, path: Path) -> None:
+    """SoC(t) of the proportional and the adaptive controllers, one panel per cycle."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..fileio import atomic_write
+
+    cycles = list(report["cycles"])
+    fig, axes = plt.subplots(len(cycles), 1, figsize=(9, 2.8 * len(cycles)), squeeze=False)
+    for ax, cyc in zip(axes[:, 0], cycles):
+        rows = report["cycles"][cyc]["strategies"]
+        soc_r = None
+        for r in rows:
+            if "soc_t" not in r:
+                continue
+            style = "-" if r["strategy"].endswith(("-pi", "-cal")) else "--"
+            ax.plot(r["time_s"], 100 * np.asarray(r["soc_t"]), style, lw=1.1, label=r["label"])
+            soc_r = report.get("soc_reference", 0.30)
+        if soc_r is not None:
+            ax.axhspan(100 * soc_r - 1, 100 * soc_r + 1, color="0.85", zorder=0, label="SoC_R +- 1 %")
+        ax.set_title(f"{cyc}: SoC(t), EXT-BWD plant (dashed: the paper's proportional SoC controller)")
+        ax.set_ylabel("SoC [%]")
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("time [s]")
+    axes[0, 0].legend(fontsize=7, ncol=2, loc="lower left")
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    plt.close(fig)
 
 
 def _clean(obj):
@@ -221,17 +315,32 @@ def _markdown(report) -> str:
          "SoC(0) = SoC_R = 0.30, engine off, gear 1.  The DP optimum V_f* is linearly interpolated at "
          "each strategy's own SoC(t_f) over a DP sweep of SoC_f (0.01 steps; '*' = extrapolated).  "
          "N_g change is relative to RB+ECMS w/o GSD.  V_f,corr is eq. 41 (regression over "
-         "SoC_R = 0.30 + {-0.04, -0.02, 0, 0.02, 0.04}).  'viol.' = steps where the EXT-BWD plant "
-         "cannot deliver the controller's choice (the Result is then 'infeasible').", ""]
+         "SoC_R = 0.30 + {-0.04, -0.02, 0, 0.02, 0.04}).  'viol.' = steps outside a bound of the "
+         "plant (a real failure: the Result is then 'infeasible'); 'sat.' = steps whose traction demand "
+         "was cut to what the powertrain delivers (the cycle's own saturated steps, which no state serves, "
+         "plus those the plant cut because the applied action could not deliver them from the plant's "
+         "state, in parentheses), as DP's external inputs report theirs.  A-ECMS (PI) = the adaptive "
+         "equivalence factor of docs/ecms.md with its default parameters; 'calibrated on hdudds' = the "
+         "preset `solvers/controllers/rb-ecms-ext_hdudds.yaml` (phev-ocp calibrate ecms), cross-validated on the "
+         "other cycles.  SoC(t) of every row: `table3_soc.png`.", ""]
     for cyc, c in report["cycles"].items():
         L += [f"## {cyc}", "",
-              "| strategy | V_f [L] (excess vs DP) | V_f* at SoC(t_f) [L] | V_f,corr [L] | SoC(t_f) [%] | N_e | N_g (change) | viol. |",
-              "|---|---|---|---|---|---|---|---|"]
+              "| strategy | status | V_f [L] (excess vs DP) | V_f* at SoC(t_f) [L] | V_f,corr [L] | SoC(t_f) [%] | N_e | N_g (change) | viol. | sat. (plant) |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
         for r in c["strategies"] + list(c["ecms_dp_lambda"]):
-            L.append(f"| {r['label']} | {_f(r['fuel_l'])} ({_f(r.get('excess_pct'), '{:+.1f}')}%) | "
+            L.append(f"| {r['label']} | {r['status']} | {_f(r['fuel_l'])} ({_f(r.get('excess_pct'), '{:+.1f}')}%) | "
                      f"{_f(r.get('dp_fuel_at_soc_l'))}{'*' if r.get('dp_extrapolated') else ''} | "
                      f"{_f(r.get('fuel_corr_l'))} | {_f(100 * r['soc_final'], '{:.2f}')} | {r['n_engine_on']} | "
-                     f"{r['n_gear_shifts']} ({_f(r.get('n_g_change_pct'), '{:+.1f}')}%) | {r['n_violating_steps']} |")
+                     f"{r['n_gear_shifts']} ({_f(r.get('n_g_change_pct'), '{:+.1f}')}%) | {r['n_violating_steps']} | "
+                     f"{r.get('n_saturated_steps', 'n/a')} ({r.get('n_plant_saturated_steps', 'n/a')}) |")
+        if c.get("bwd_plant"):
+            L += ["", "Same controllers on the BWD plant (no DP comparison):", "",
+                  "| strategy | status | V_f [L] | SoC(t_f) [%] | viol. | sat. (plant) | speed deficit [km/h] |",
+                  "|---|---|---|---|---|---|---|"]
+            for r in c["bwd_plant"]:
+                L.append(f"| {r['label']} | {r['status']} | {_f(r['fuel_l'])} | {_f(100 * r['soc_final'], '{:.2f}')} | "
+                         f"{r['n_violating_steps']} | {r['n_saturated_steps']} ({r['n_plant_saturated_steps']}) | "
+                         f"{_f(r['speed_deficit_kmh'], '{:.2f}')} |")
         L += ["", "DP sweep: " + "; ".join(
             f"SoC_f {d['soc_f_target']:.2f}: {d['status']} ({d['constraints']}) {_f(d['fuel_l'])} L, "
             f"SoC(t_f) {_f(d['soc_final'], '{:.4f}')}, N_e {d['n_engine_on']}, N_g {d['n_gear_shifts']}"
@@ -262,8 +371,28 @@ def _discussion(report) -> list[str]:
     best = [min(c["strategies"], key=lambda r: r["excess_pct"] if math.isfinite(r["excess_pct"] or float("nan"))
                 else 1e9)["strategy"] for c in cyc.values()]
     socs = _rng([100 * r["soc_final"] for v in by.values() for r in v], "{:.1f}")
-    viol = sum(r["n_violating_steps"] for v in by.values() for r in v)
+    viol = sum(r["n_violating_steps"] for c in cyc.values() for r in c["strategies"] + c.get("bwd_plant", []))
+    rows_all = [r for c in cyc.values() for r in c["strategies"] + c.get("bwd_plant", [])]
+    n_ok = sum(r["status"] == "ok" for r in rows_all)
+    cut = sum(r.get("n_plant_saturated_steps", 0) for r in rows_all)
+    pick = {key: [next((r for r in c["strategies"] if r["strategy"] == key), None) for c in cyc.values()]
+            for key in ("rb-ecms-pi", "rb-ecms-gsd-pi", "rb-ecms-ext-pi", "rb-ecms-ext-cal")}
+    ad = [r for k in ("rb-ecms-pi", "rb-ecms-gsd-pi", "rb-ecms-ext-pi") for r in pick[k] if r]
+    ad_socs = _rng([100 * r["soc_final"] for r in ad], "{:.2f}")
+    ext_pi = _rng([r["excess_pct"] for r in pick["rb-ecms-ext-pi"] if r])
+    cal = {c: r for c, r in zip(cyc, pick["rb-ecms-ext-cal"]) if r}
+    cal_txt = ("; calibrated on hdudds: " + ", ".join(f"{c} {_f(r['excess_pct'], '{:+.1f}')} % at SoC(t_f) "
+                                                        f"{_f(100 * r['soc_final'], '{:.2f}')} %" for c, r in cal.items())
+               if cal else "")
     return [
+        f"* **Feasibility**: {n_ok} of {len(rows_all)} closed-loop runs (EXT-BWD and BWD plants) end 'ok'; "
+        f"{viol} steps outside a plant bound.  Controllers apply only actions that meet every bound of the "
+        "plant's model from the plant's state (RB+ECMS, which plans on BWD, checks its pick on the "
+        "plant's model), hold a gear or keep/start the engine before a surge in the preview that electric "
+        "drive cannot serve, and where no candidate delivers the demand the plant cuts the traction torque "
+        f"to what it delivers ({cut} such steps in all runs), recorded with the speed lag.",
+        f"* **Adaptation** (A-ECMS, PI on the SoC error, default parameters): SoC(t_f) {ad_socs} % "
+        f"(SoC_R 30 %); RB+ECMS-EXT with it {ext_pi} % above DP{cal_txt}.",
         f"* **GSD** changes N_g by {gsd_ng} % (paper: -43 ... -54 %): reproduced.",
         f"* **RB+ECMS-EXT** changes N_g by only {ext_ng} % (paper: -43 ... -53 %, i.e. comparable to "
         "GSD): *not* reproduced.  Most steps are electric (engine off), where the only shift cost "
@@ -286,15 +415,11 @@ def _discussion(report) -> list[str]:
         "it drives electrically whenever the RB layer lets it, and the SoC settles 2-5 % below "
         "SoC_R.  The comparison with DP is made at each strategy's own SoC(t_f), as in the paper, "
         "so this shifts V_f but not the excess.  Parameters were not tuned.",
-        f"* **Infeasible steps** ({viol} in all strategy runs): where a torque surge follows an "
-        "electric-drive step, an engine start or shift on EXT-BWD cuts the engine torque by r_c "
-        "and no candidate from that previous state satisfies the M/G torque and battery current "
-        "limits; the least-violating candidate is applied and the Result is marked infeasible.  " +
-        ("The DP, which plans ahead, serves every step from some state (all its sweep runs are ok): "
-         "the causal controllers do not start the engine or pick the gear before the surge comes."
-         if all(d["status"] == "ok" for v in report["cycles"].values() for d in v["dp_sweep"]) else
-         "Some of these steps no state can serve at all: the DP reports them and solves them with "
-         "eq. 39's penalty K_g (note below)."),
+        "* **Saturated steps**: where a torque surge follows an electric-drive step, an engine start "
+        "or shift on EXT-BWD cuts the engine torque by r_c, and from that previous state no candidate "
+        "satisfies the M/G torque and battery current limits.  The preview check removes most of them "
+        "(it holds the gear the start needs, or starts early); the rest are the cycle's own saturated "
+        "steps, which only the best state serves, and the plant delivers what it can there.",
         ("* **DP resolution**: `--fast` uses `dp_fast` (81 SoC x 30 torque levels); a strategy "
          "within about 1-2 % of it is within the coarse DP's own error; the default `dp_paper` "
          "(200 x 200, sec. 5.1) is the reference." if report["dp_preset"] == "dp_fast" else

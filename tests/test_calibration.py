@@ -1,0 +1,49 @@
+"""``phev-ocp calibrate ecms`` on a tiny problem, and controller presets."""
+from __future__ import annotations
+
+import pytest
+import yaml
+from conftest import builtin_cycle_head
+
+from phev_ocp.cli import main
+from phev_ocp.controllers.base import build_controller
+from phev_ocp.controllers.calibration import calibrate
+from phev_ocp.errors import InputError
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    cyc = builtin_cycle_head(tmp_path_factory, "manhattan", 150)
+    return cyc.source if getattr(cyc, "source", None) else cyc
+
+
+def test_calibration_improves_its_objective_on_a_cycle_head(tiny):
+    cal = calibrate("rb-ecms", str(tiny), "bwd", parameters=["a_ek_g_per_kwh", "k_soc_w"], max_evaluations=8)
+    assert cal.n_evaluations >= 6
+    assert cal.objective < cal.initial_objective
+    assert set(cal.options) >= {"a_ek_g_per_kwh", "k_soc_w"}
+    assert min(h["objective"] for h in cal.history) == pytest.approx(cal.objective)
+
+
+def test_calibrate_command_writes_a_preset_that_simulate_loads(tiny, tmp_path):
+    rc = main(["--quiet", "calibrate", "ecms", "--cycle", str(tiny), "--strategy", "rb-ecms", "--model", "bwd",
+               "--parameters", "p_on_w", "--adaptation", "none", "--max-evaluations", "3",
+               "--out-dir", str(tmp_path), "--name", "tiny"])
+    assert rc == 0
+    path = tmp_path / "tiny.yaml"
+    data = yaml.safe_load(path.read_text())
+    assert data["strategy"] == "rb-ecms" and "p_on_w" in data["options"]
+    ctrl = build_controller("rb-ecms", options={"preset": str(path), "soc_reference": 0.3})
+    assert ctrl.rb.p_on_w == pytest.approx(data["options"]["p_on_w"])
+    # an option beside the preset overrides it
+    ctrl = build_controller("rb-ecms", options={"preset": str(path), "p_on_w": 99e3})
+    assert ctrl.rb.p_on_w == 99e3
+    with pytest.raises(InputError, match="strategy"):
+        build_controller("rb-ecms-ext", options={"preset": str(path)})
+
+
+def test_unknown_preset_and_parameter_are_named(tiny):
+    with pytest.raises(InputError, match="preset"):
+        build_controller("rb-ecms", options={"preset": "no_such_preset"})
+    with pytest.raises(InputError, match="parameters"):
+        calibrate("rb-ecms", str(tiny), "bwd", parameters=["k_soc"], max_evaluations=2)
