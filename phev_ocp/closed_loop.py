@@ -39,6 +39,8 @@ SIM_KEYS = {
     "engine_on_initial": "0 or 1",
     "gear_initial": "a gear number",
     "max_speed_deficit_kmh": "the largest lag behind the cycle's speed with which a run is ok, km/h >= 0 (default 2)",
+    "plant_codegen": "true or false (the forward plant's interval compiled to C, default true; false: "
+                     "CasADi's virtual machine, no compilation, ~10x slower)",
 }
 
 
@@ -79,7 +81,12 @@ def simulate(controller, plant, initial_state: State, *, method: str | None = No
         raise InputError("simulate", "plant time step", info.dt_s,
                          f"the controller's control interval {float(controller.dt_s):g} s")
     horizon = int(controller.horizon)
+    # a controller may bring its own preview source (controllers/preview.py); default: perfect
+    preview_of = getattr(controller, "preview_source", None) or Preview.of
     state = plant.reset(initial_state)
+    bind = getattr(controller, "bind_plant", None)
+    if bind is not None:  # a controller that checks its actions against the plant's bounds
+        bind(plant)
     controller.reset(state)
     log = PlantLog(info, state)
     n = info.n_steps
@@ -87,7 +94,7 @@ def simulate(controller, plant, initial_state: State, *, method: str | None = No
     modes: dict[str, int] = {}
     name = method or getattr(controller, "name", type(controller).__name__)
     for k in progress(range(n), desc=desc or f"simulate {name}"):
-        preview = Preview.of(plant.inputs, k, horizon)
+        preview = preview_of(plant.inputs, k, horizon)
         t0 = time.perf_counter()
         a = controller.step(state, preview)
         step_s[k] = time.perf_counter() - t0
@@ -107,8 +114,21 @@ def simulate(controller, plant, initial_state: State, *, method: str | None = No
     res = result_from_log(log, method=name, metadata=meta, soc_target=soc_target, feasibility_tol=feasibility_tol)
     # A causal controller can meet steps it cannot serve from the state it is in (e.g. a torque
     # surge right after an electric-drive step on EXT-BWD: an engine start or shift cuts the
-    # engine torque by r_c); they are counted, and the Result says "infeasible".
+    # engine torque by r_c).  The plant then delivers what it can and reports the step as
+    # saturated (plants/saturation.py); a bound it reports violated is counted here, and the
+    # Result says "infeasible".
     res.summary["n_violating_steps"] = int(np.sum(log.violating_steps(feasibility_tol)))
+    cols = log.columns()
+    if "torque_deficit_nm" in cols:
+        cut = np.flatnonzero(np.asarray(cols["torque_deficit_nm"]) > 0)
+        res.metadata["plant_saturated_steps"] = [
+            {"step": int(k), "torque_deficit_nm": float(cols["torque_deficit_nm"][k]),
+             "speed_lag_kmh": float(cols["speed_lag_kmh"][k])} for k in cut]
+        if cut.size:
+            res.metadata.setdefault("notices", []).append(
+                f"{info.cycle}: {cut.size} steps the applied action could not deliver from the plant's state; "
+                f"the plant cut the wheel torque (largest lag {float(np.max(cols['speed_lag_kmh'])):.2f} km/h, "
+                f"steps {', '.join(str(int(k)) for k in cut[:10])}{' ...' if cut.size > 10 else ''})")
     return res
 
 
@@ -178,8 +198,9 @@ def simulate_strategy(strategy: str, plant: str = "ext-bwd", cycle: str = "hdudd
     ----------
     strategy : str
         A name of :data:`phev_ocp.registry.CONTROLLERS`.
-    plant : {"bwd", "ext-bwd"}
-        The backward plant's model.
+    plant : {"bwd", "ext-bwd", "fwd"}
+        The plant (:data:`phev_ocp.plants.PLANT_NAMES`); for ``fwd`` the controller plans on its
+        own kind of backward model.
     cycle : str
         A built-in cycle name or a CSV path.
     soc_initial : float
@@ -209,13 +230,15 @@ def simulate_strategy(strategy: str, plant: str = "ext-bwd", cycle: str = "hdudd
         raise InputError(source, "soc_initial", soc0, "a SoC fraction in (0, 1)")
     par, pp, sim, ctrl_opts = split_sets(dict(sets or {}))
     for k, v in sim.items():
-        if k == "fuel_correction" and not isinstance(v, bool):
+        if k in ("fuel_correction", "plant_codegen") and not isinstance(v, bool):
             raise InputError(source, k, v, SIM_KEYS[k])
         if k == "fuel_correction_offsets" and not (isinstance(v, list) and len(v) >= 2 and
                                                     all(isinstance(q, (int, float)) for q in v)):
             raise InputError(source, k, v, SIM_KEYS[k])
     params = load_params(overrides=par)
-    model = build_model(plant, params)
+    from .plants import finish_run, make_plant, planning_model_kind
+
+    model = build_model(planning_model_kind(plant, cls), params)  # the forward plant is no planning model
     tol = sim.get("max_speed_deficit_kmh", DEFAULT_SPEED_DEFICIT_TOL_KMH)
     if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0.0 <= float(tol) < float("inf"):
         raise InputError(source, "max_speed_deficit_kmh", tol, SIM_KEYS["max_speed_deficit_kmh"])
@@ -248,9 +271,10 @@ def simulate_strategy(strategy: str, plant: str = "ext-bwd", cycle: str = "hdudd
     if ready.controller is None:
         return ready.failure
     controller = ready.controller
-    bp = BackwardPlant(ready.model, ready.inputs, p_plant)
+    bp = make_plant(plant, ready.model, ready.inputs, p_plant, cycle, codegen=sim.get("plant_codegen", True))
     res = simulate(controller, bp, ready.initial, method=strategy, soc_target=soc_ref,
                    metadata={"build_s": time.perf_counter() - t0, **ready.metadata})
+    res = finish_run(bp, res)
     res.summary["wall_s"] = time.perf_counter() - t0
     # eq. 41 is part of every report (the paper's Table 4 compares V_f,corr); it costs a few more
     # runs, so fuel_correction=false skips it.

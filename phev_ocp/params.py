@@ -269,6 +269,49 @@ class ControlParams:
 
 
 @dataclass(frozen=True)
+class ForwardParams:
+    """Forward-looking dynamic model and its low-level control (sec. 2.3, 3.3; docs/forward.md).
+
+    Capacities are torques at the element's own input side; lags are first-order time constants.
+    """
+
+    llc_sample_time_s: float = _p("s")
+    mg_torque_lag_s: float = _p("s")
+    engine_torque_fall_lag_s: float = _p("s")
+    brake_lag_s: float = _p("s")
+    clutch_capacity_nm: float = _p("Nm")
+    splitter_sync_capacity_nm: float = _p("Nm")
+    main_sync_capacity_nm: float = _p("Nm")
+    range_sync_capacity_nm: float = _p("Nm")
+    engaged_capacity_nm: float = _p("Nm")
+    stiction_margin_fraction: float = _p("-", "fraction")
+    splitter_ratios: tuple = _p("-", "ratios")
+    shaft_stiffness_nm_per_rad: float = _p("Nm/rad")
+    shaft_damping_nms_per_rad: float = _p("Nm s/rad", "nonnegative")
+    tyre_friction_coeff: float = _p("-")
+    tyre_shape_coeff: float = _p("-")
+    tyre_slip_stiffness_coeff: float = _p("-")
+    tyre_relaxation_length_m: float = _p("m")
+    fuel_lhv_j_per_kg: float = _p("J/kg")
+    engine_zero_speed_band_radps: float = _p("rad/s")
+    wheel_zero_speed_band_radps: float = _p("rad/s")
+    vehicle_zero_speed_band_mps: float = _p("m/s")
+    engine_fire_speed_fraction: float = _p("-", "fraction")
+    engine_stall_speed_fraction: float = _p("-", "fraction")
+    idle_governor_gain_nms_per_rad: float = _p("Nm s/rad", "nonnegative")
+    clutch_lock_slip_radps: float = _p("rad/s")
+    clutch_close_ramp_s: float = _p("s")
+    mg_sync_slip_radps: float = _p("rad/s")
+    mg_sync_damping_ratio: float = _p("-")
+    mg_sync_equivalent_time_constant_s: float = _p("s")
+    shift_torque_ramp_s: float = _p("s")
+    regen_fade_speed_mps: float = _p("m/s")
+    bms_soc_derate_band_fraction: float = _p("-", "fraction")
+    driver_damping_ratio: float = _p("-")
+    driver_equivalent_time_constant_s: float = _p("s")
+
+
+@dataclass(frozen=True)
 class Provenance:
     """Where one value comes from."""
 
@@ -299,6 +342,7 @@ class VehicleParamSet:
     inertias: InertiaParams
     transient: TransientParams
     control: ControlParams
+    forward: ForwardParams
     provenance: Mapping[str, Provenance] = field(default_factory=dict, compare=False)
     source: str = ""
 
@@ -329,6 +373,7 @@ _GROUPS = {
     "vehicle": VehicleParams, "gearbox": GearboxParams, "final_drive": FinalDriveParams,
     "engine": EngineParams, "mg": MGParams, "battery": BatteryParams,
     "inertias": InertiaParams, "transient": TransientParams, "control": ControlParams,
+    "forward": ForwardParams,
 }
 _TOP = {"name", "gravity_m_per_s2"}
 
@@ -644,5 +689,5 @@ def describe(ps: VehicleParamSet) -> list[tuple[str, Any, str, str, str]]:
 __all__ = [
     "Curve", "Grid2D", "VehicleParamSet", "VehicleParams", "GearboxParams", "FinalDriveParams",
     "EngineParams", "MGParams", "BatteryParams", "InertiaParams", "TransientParams",
-    "ControlParams", "Provenance", "load_params", "describe", "DEFAULT_PARAMS_FILE",
+    "ControlParams", "ForwardParams", "Provenance", "load_params", "describe", "DEFAULT_PARAMS_FILE",
 ]

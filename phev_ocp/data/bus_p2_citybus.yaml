@@ -94,3 +94,40 @@ control:
   p_off_w: {value: 30000, status: paper, ref: "P App. A"}
   k_soc_w: {value: 736000, status: paper, ref: "P App. A"}
   delta_soc_fraction: {value: 0.02, status: paper, ref: "P App. A"}
+forward:
+  # Forward-looking dynamic model (P sec. 2.3) and its low-level control (P sec. 3.3); docs/forward.md.
+  # The clutch and synchronizer actuator lags and the 0.27 s / 0.1 s timings are in transient: above.
+  llc_sample_time_s: {value: 0.020, status: paper, ref: "P sec. 3.3 (low-level control sampled at 20 ms)"}
+  mg_torque_lag_s: {value: 0.010, status: paper, ref: "P sec. 2.3 T_MG"}
+  engine_torque_fall_lag_s: {value: 0.010, status: paper, ref: "P sec. 2.3 (torque decrease); rise: engine turbo PT1 table"}
+  brake_lag_s: {value: 0.010, status: paper, ref: "P sec. 2.3"}
+  clutch_capacity_nm: {value: 2000, status: estimated, ref: "tau_mcl,max: ~2.2x the 918 Nm engine peak (HD single-plate clutch)"}
+  splitter_sync_capacity_nm: {value: 400, status: estimated, ref: "cone torque at the input shaft; ~0.15 s to synchronize I_MG1 over a splitter step at 1500 rpm"}
+  main_sync_capacity_nm: {value: 150, status: estimated, ref: "P sec. 2.3 replaces the m dog clutches by (half-)synchronizers; small cone, the M/G synchronizes"}
+  range_sync_capacity_nm: {value: 800, status: estimated, ref: "range synchronizer cone torque at the mainshaft"}
+  engaged_capacity_nm: {value: 50000, status: estimated, ref: "engaged dog teeth: never slip in the operating range"}
+  stiction_margin_fraction: {value: 0.05, status: estimated, ref: "static over kinetic capacity (unlock hysteresis)"}
+  splitter_ratios: {value: [1.27, 1.00], status: derived, ref: "Table 1: h11/h12 = 1.27 (s1), s2 = 1 by choice of the countershaft reference speed"}
+  shaft_stiffness_nm_per_rad: {value: 90000, status: estimated, ref: "SOURCES Estimated: output-shaft compliance at the wheel side"}
+  shaft_damping_nms_per_rad: {value: 1000, status: estimated, ref: "SOURCES Estimated: damping ratio 0.05-0.2 over the gears"}
+  tyre_friction_coeff: {value: 0.8, status: estimated, ref: "Pacejka D/F_z, dry asphalt"}
+  tyre_shape_coeff: {value: 1.65, status: estimated, ref: "Pacejka C, longitudinal (typical value)"}
+  tyre_slip_stiffness_coeff: {value: 10.0, status: estimated, ref: "Pacejka BCD/F_z: longitudinal slip stiffness per unit load, truck tyre"}
+  tyre_relaxation_length_m: {value: 0.5, status: estimated, ref: "longitudinal relaxation length of a 22.5 in truck tyre"}
+  fuel_lhv_j_per_kg: {value: 42.7e6, status: public, ref: "F (diesel LHV 42,700 kJ/kg)"}
+  engine_zero_speed_band_radps: {value: 1.0, status: estimated, ref: "drag torque regularised to 0 at standstill over this band"}
+  wheel_zero_speed_band_radps: {value: 0.2, status: estimated, ref: "transmission spin loss regularised to 0 at standstill"}
+  vehicle_zero_speed_band_mps: {value: 0.05, status: estimated, ref: "rolling resistance regularised to 0 at standstill"}
+  engine_fire_speed_fraction: {value: 0.9, status: estimated, ref: "the engine fires once dragged above this fraction of idle speed"}
+  engine_stall_speed_fraction: {value: 0.5, status: estimated, ref: "below this fraction of idle the ECU cuts the fuel (stall); the firing engine's lower speed bound"}
+  idle_governor_gain_nms_per_rad: {value: 20.0, status: estimated, ref: "P idle governor while the clutch is open"}
+  clutch_lock_slip_radps: {value: 2.0, status: estimated, ref: "P sec. 3.3.2 phase 2 'zero-speed threshold'"}
+  clutch_close_ramp_s: {value: 0.10, status: estimated, ref: "P sec. 3.3.2 phase 3 ramp of c_mclR to 1 (duration not given)"}
+  mg_sync_slip_radps: {value: 3.0, status: estimated, ref: "P sec. 3.3.3 phase 4 starts when omega_m2 'approaches' omega_ms"}
+  mg_sync_damping_ratio: {value: 0.707, status: estimated, ref: "damping optimum D2 = 0.5 (P gives none for the M/G speed PI)"}
+  mg_sync_equivalent_time_constant_s: {value: 0.06, status: estimated, ref: "3x the 20 ms sampling (P gives none)"}
+  shift_torque_ramp_s: {value: 0.10, status: estimated, ref: "P sec. 3.3.3 phase 5 M/G torque build-up (duration not given)"}
+  regen_fade_speed_mps: {value: 1.0, status: estimated, ref: "below this speed the generator limit of eq. 13 fades to 0 (regeneration cannot hold a bus at rest)"}
+  bms_soc_derate_band_fraction: {value: 0.005, status: estimated, ref: "the BMS ramps the discharge (charge) current limit to 0 over this SoC band above soc_min (below soc_max)"}
+  driver_damping_ratio: {value: 0.45, status: paper, ref: "P sec. 3.1"}
+  driver_equivalent_time_constant_s: {value: 0.75, status: paper, ref: "P sec. 3.1"}
