@@ -81,6 +81,11 @@ def cmd_inspect(args) -> int:
     from .params import describe, load_params
 
     params = load_params(args.params) if args.params else load_params()
+    if args.model == "fwd":
+        from .models.forward import build_forward, describe_forward
+
+        print("\n".join(describe_forward(build_forward(params))))
+        return 0
     if args.jacobian:
         jac = Path(args.jacobian)
         if jac.is_dir():
@@ -243,23 +248,6 @@ def _soc_sweep(spec: str) -> list[float]:
     return [round(a + i * c, 10) for i in range(n)]
 
 
-def _ignore_sigint() -> None:
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
-def _solve_one(problem_path: str, sets: dict, soc_final, out_dir: str, quiet: bool, plots: bool):
-    from .api import solve
-
-    set_quiet(quiet)
-    if soc_final is not None:
-        sets = {**sets, "soc_final": soc_final}
-    res = solve(problem_path, sets)
-    res.write(out_dir, plots=plots)
-    return res.to_json_dict()
-
-
 def cmd_solve(args) -> int:
     from .problem import load_problem, parse_sets
 
@@ -270,37 +258,17 @@ def cmd_solve(args) -> int:
     out = check_output_dir(args.out)
     problem = load_problem(args.problem, sets)  # validated before any work or output, loaded once
     if targets:
-        import multiprocessing
+        # a one-axis sweep on the sweep engine (docs/sweeps.md): DIR/summary.csv, DIR/runs/<hash>/
+        from .sweeps import Sweep, run_sweep
 
-        from .progress import progress
-
-        # spawn, not fork: a forked child inherits the parent's OpenMP / numba thread pools
-        # with their locks held and can hang forever
-        # the workers ignore Ctrl-C: the parent alone handles it, by terminating them
-        pool = multiprocessing.get_context("spawn").Pool(args.jobs, initializer=_ignore_sigint)
-        try:
-            jobs = [pool.apply_async(_solve_one, (args.problem, sets, s, str(out / f"soc_final_{s:.4f}"),
-                                                  True, not args.no_plots)) for s in targets]
-            rows = [j.get() for j in progress(jobs, desc="soc_final sweep")]
-        except BaseException:
-            # Ctrl-C (or a failed run): stop the workers now, with what they have queued
-            pool.terminate()
-            raise
-        finally:
-            pool.close()
-            pool.join()
-        from .fileio import atomic_write_text
-
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out / "sweep.json", json.dumps(rows, indent=2) + "\n")
-        hdr = "soc_final_target,status,fuel_l,soc_final,n_engine_on,n_gear_shifts,wall_s"
-        lines = [hdr] + [f"{r.get('soc_target', '')},{r['status']},{r.get('fuel_l')},{r.get('soc_final')},"
-                         f"{r.get('n_engine_on')},{r.get('n_gear_shifts')},{r.get('wall_s')}" for r in rows]
-        atomic_write_text(out / "sweep.csv", "\n".join(lines) + "\n")
-        for r in rows:
-            print(f"soc_f={r.get('soc_target')}: {r['status']} fuel {r.get('fuel_l')} L, "
-                  f"SoC(tf) {r.get('soc_final')}")
-        return 0 if all(r["status"] == "ok" for r in rows) else 1
+        sweep = Sweep("--soc-final", Path(problem.source).resolve(), sets, [("soc_final", targets)],
+                      plots=not args.no_plots)
+        outcome = run_sweep(sweep, out, workers=args.jobs, desc="soc_final sweep")
+        for r in outcome.rows:
+            print(f"soc_f={r['soc_final']}: {r['status']} fuel {r.get('fuel_l')} L, "
+                  f"SoC(tf) {r.get('soc_final_reached')}" + (f" ({r['error']})" if r.get("error") else ""))
+        print(f"summary: {outcome.summary}")
+        return 0 if outcome.ok else 1
     from .api import solve
 
     res = solve(problem)
@@ -330,13 +298,23 @@ def cmd_simulate(args) -> int:
     from .closed_loop import simulate_strategy
 
     load_plugins()
-    CONTROLLERS.get(args.strategy, "--strategy", "--strategy")  # the command line's own flag names
+    if (args.strategy is None) == (getattr(args, "controls", None) is None):
+        raise InputError("command line", "--strategy/--controls", args.strategy or args.controls,
+                         "exactly one of --strategy NAME (closed loop) or --controls PATH/trajectory.csv (open loop)")
+    if args.strategy is not None:
+        CONTROLLERS.get(args.strategy, "--strategy", "--strategy")  # the command line's own flag names
     if not (0.0 < args.soc_initial < 1.0):
         raise InputError("--soc-initial", "--soc-initial", args.soc_initial, "a SoC fraction in (0, 1)")
     out = check_output_dir(args.out)
-    res = simulate_strategy(args.strategy, args.model, args.cycle, args.soc_initial, parse_sets(args.set),
-                            source="--set")
-    res.write(out, plots=not args.no_plots and bool(res.trajectory))
+    if args.strategy is None:
+        from .plants.forward_replay import replay_controls
+
+        res = replay_controls(args.controls, args.model, args.cycle, args.soc_initial, parse_sets(args.set),
+                              source="--set")
+    else:
+        res = simulate_strategy(args.strategy, args.model, args.cycle, args.soc_initial, parse_sets(args.set),
+                                source="--set")
+    res.write(out, plots=not args.no_plots and bool(res.trajectory))  # with the forward plant's trace.csv
     print_summary(res.to_json_dict())
     return 0 if res.ok else 1
 
@@ -356,7 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_cycles)
 
     s = sub.add_parser("inspect", parents=[quiet], help="print a model's signature, size and parameters")
-    s.add_argument("model", choices=["bwd", "ext-bwd"])
+    s.add_argument("model", choices=["bwd", "ext-bwd", "fwd"])
     s.add_argument("--params", help="vehicle parameter YAML (default: the built-in bus)")
     s.add_argument("--params-table", action="store_true", help="also print each parameter's source")
     s.add_argument("--jacobian", metavar="FILE.png", help="draw the Jacobian sparsity of step")
@@ -382,8 +360,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_solve)
 
     s = sub.add_parser("simulate", parents=[quiet], help="closed-loop simulation of a controller")
-    s.add_argument("--strategy", required=True)
-    s.add_argument("--model", default="ext-bwd", choices=["bwd", "ext-bwd"])
+    s.add_argument("--strategy", help="a registered controller (closed loop)")
+    s.add_argument("--controls", metavar="PATH", help="a trajectory.csv to replay open loop (instead of --strategy)")
+    s.add_argument("--model", default="ext-bwd", choices=["bwd", "ext-bwd", "fwd"],
+                   help="the plant (fwd: the forward dynamic model; the controller plans on its own model)")
     s.add_argument("--cycle", default="hdudds")
     s.add_argument("--out", required=True)
     s.add_argument("--soc-initial", type=float, default=0.30)

@@ -226,7 +226,9 @@ def external_inputs(model: Model, cycle, soc_reference: float | None = None,
     n = speed.size - 1
     grade = 0.5 * (grade_s[:-1] + grade_s[1:])
     use_m_add = model.extended and prm.transient.include_m_add_flag > 0
-    shift_map = build_shift_map(build_model("bwd", prm, dt)) if use_m_add else None
+    # kept with the model: a sweep's runs on one model build the BWD model and its map once
+    shift_map = model.memo(("electric_shift_map",), lambda: build_shift_map(build_model("bwd", prm, dt))) \
+        if use_m_add else None
     road = comp.road_load
     deliverable = DeliveryCheck(model, soc_reference)
 
