@@ -133,9 +133,14 @@ def test_solve_soc_final_sweep_in_parallel(tmp_path, capsys):
     import csv
     import json
 
+    import os
+
     out = tmp_path / "sweep"
+    env = {k: os.environ.get(k) for k in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "MALLOC_TRIM_THRESHOLD_")}
     rc = main(["--quiet", "solve", "problems/manhattan_bwd.yaml", "--out", str(out), "--set", "solver=dp_fast",
                "--set", "horizon_steps=150", "--soc-final", "0.29:0.30:0.01", "--jobs", "2", "--no-plots"])
+    # the workers' thread limits stay theirs: a changed NUMBA_NUM_THREADS here breaks numba's next compile
+    assert {k: os.environ.get(k) for k in env} == env
     rows = list(csv.DictReader((out / "summary.csv").open()))
     assert [float(r["soc_final"]) for r in rows] == [0.29, 0.30]
     for r in rows:

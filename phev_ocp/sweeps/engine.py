@@ -37,12 +37,15 @@ SUMMARY_COLUMNS_AFTER = ("status", *RESULT_FIELDS, "error", "reused")
 #:   kill too);
 #: * no statistical profiler sampling the runs' stacks every 10 ms, no GIL sampling: the runs are
 #:   long calls into compiled code;
-#: * the workers' environment is the thread limits only.  Dask's default also sets
-#:   ``MALLOC_TRIM_THRESHOLD_``, which turns off glibc's adaptive mmap threshold: every large
-#:   temporary array of a DP run is then mapped and unmapped, and a run costs about 18 % more CPU.
+#: * no pre-spawn environment.  Dask's default sets ``MALLOC_TRIM_THRESHOLD_``, which turns off
+#:   glibc's adaptive mmap threshold: every large temporary array of a DP run is then mapped and
+#:   unmapped, and a run costs about 18 % more CPU.  The nanny also writes that environment into
+#:   *this* process's ``os.environ`` (a LocalCluster's nannies live here), so the thread limits go
+#:   through the workers' own ``env`` instead: a ``NUMBA_NUM_THREADS`` changed under a running
+#:   numba makes its next compilation fail.
 LOCAL_CONFIG = {"distributed.scheduler.allowed-failures": 0, "distributed.worker.profile.enabled": False,
                 "distributed.admin.system-monitor.gil.enabled": False,
-                "distributed.nanny.pre-spawn-environ": dict(THREAD_ENV)}
+                "distributed.nanny.pre-spawn-environ": {}}
 
 
 @dataclass

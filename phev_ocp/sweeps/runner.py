@@ -67,8 +67,9 @@ def run_task(task: Mapping[str, Any]) -> dict:
     from ..problem import load_problem
     from ..progress import set_quiet
 
-    for k, v in (THREAD_ENV.items() if task.get("threads") == 1 else ()):
-        os.environ.setdefault(k, v)  # for libraries not loaded yet in this process
+    # the thread limits of THREAD_ENV are set in a worker's environment before it starts (engine.py,
+    # bench_sweep.py); changing os.environ here, in a process whose numba threads may already run,
+    # would make numba refuse its next compilation
     set_quiet(True)
     t0, c0 = time.perf_counter(), time.process_time()
     host = {"pid": os.getpid()}
