@@ -32,6 +32,12 @@ class PIGains:
     t_i_s: float
 
 
+def _longitudinal_plant(fm, gear: int, speed_mps: float) -> tuple[float, float]:
+    """``(a, b)`` of the linearised longitudinal dynamics ``dv/dtau_w = b / (s + a)`` in ``gear``."""
+    m_eq = fm.equivalent_mass_kg(gear)
+    return fm.road_load_slope(speed_mps) / m_eq, 1.0 / (fm.params.vehicle.wheel_radius_m * m_eq)
+
+
 def lumped_lag_s(fm) -> float:
     """M/G torque lag plus half the low-level sample (its mean delay)."""
     return float(fm.params.forward.mg_torque_lag_s + 0.5 * fm.dt_s)
@@ -46,9 +52,7 @@ def driver_gains(fm, gear: int, speed_mps: float = 10.0) -> PIGains:
     ``T_I = T_e / (1 + a / (K b))``.
     """
     fw = fm.params.forward
-    m_eq = fm.equivalent_mass_kg(gear)
-    a = fm.road_load_slope(speed_mps) / m_eq
-    b = 1.0 / (fm.params.vehicle.wheel_radius_m * m_eq)
+    a, b = _longitudinal_plant(fm, gear, speed_mps)
     t_e = fw.driver_equivalent_time_constant_s
     d2 = 1.0 / (4.0 * fw.driver_damping_ratio ** 2)
     u = (1.0 + a * lumped_lag_s(fm)) / (d2 * t_e) - a
@@ -70,9 +74,7 @@ def driver_loop(fm, gear: int, speed_mps: float = 10.0):
     import control as ct
 
     g = driver_gains(fm, gear, speed_mps)
-    m_eq = fm.equivalent_mass_kg(gear)
-    a = fm.road_load_slope(speed_mps) / m_eq
-    b = 1.0 / (fm.params.vehicle.wheel_radius_m * m_eq)
+    a, b = _longitudinal_plant(fm, gear, speed_mps)
     plant = ct.tf([b], [1.0, a]) * ct.tf([1.0], [lumped_lag_s(fm), 1.0])
     pi = ct.tf([g.k * g.t_i_s, g.k], [g.t_i_s, 0.0])
     return ct.feedback(pi * plant, 1), plant, pi, g

@@ -108,6 +108,31 @@ def _p_ok_at(p, soc, p_lo, p_hi, s0, inv_hs, ns):
     return max(p_lo[i0], p_lo[i0 + 1]) <= p <= min(p_hi[i0], p_hi[i0 + 1])
 
 
+def _control_at(soc, k, fuel, pb, pen, bt, bt_p0, bt_inv_dp, p_lo, p_hi, s0, inv_hs, ns, npn, exclude):
+    """One tabulated control (column ``k``) at an off-grid SoC: ``(fuel, penalty count, soc_next)``.
+
+    ``fuel`` is inf where the control is unusable: infeasible, or, in exclude mode, outside the
+    battery power window at ``soc`` or the battery table.  In penalty mode each of those counts
+    one penalty instead.
+    """
+    f = fuel[k]
+    if f == np.inf:
+        return np.inf, 0, soc
+    npc = 0 if exclude else int(pen[k])
+    p = pb[k]
+    if not _p_ok_at(p, soc, p_lo, p_hi, s0, inv_hs, ns):
+        if exclude:
+            return np.inf, 0, soc
+        npc += 1
+    j, w, pout = _p_index(p, bt_p0, bt_inv_dp, npn)
+    if pout > 0:
+        if exclude:
+            return np.inf, 0, soc
+        npc += 1
+    sn, _ = _soc_step_at(bt, j, w, soc, s0, inv_hs, ns)
+    return f, npc, sn
+
+
 def _step_cost_at(soc, a, nc, fuel, pb, pen, nextd, vnext, bnext, bt, bt_p0, bt_inv_dp, p_lo, p_hi,
                   s0, inv_hs, kg, exclude, gear, prefer):
     """Best control at one off-grid SoC: (cost, control index, soc_next, penalty count).
@@ -123,21 +148,10 @@ def _step_cost_at(soc, a, nc, fuel, pb, pen, nextd, vnext, bnext, bt, bt_p0, bt_
     bsn = soc
     bpen = 0
     for c in range(nc):
-        f = fuel[a * nc + c]
+        f, npc, sn = _control_at(soc, a * nc + c, fuel, pb, pen, bt, bt_p0, bt_inv_dp, p_lo, p_hi,
+                                 s0, inv_hs, ns, npn, exclude)
         if f == np.inf:
             continue
-        npc = 0 if exclude else int(pen[a * nc + c])
-        p = pb[a * nc + c]
-        if not _p_ok_at(p, soc, p_lo, p_hi, s0, inv_hs, ns):
-            if exclude:
-                continue
-            npc += 1
-        j, w, pout = _p_index(p, bt_p0, bt_inv_dp, npn)
-        if pout > 0:
-            if exclude:
-                continue
-            npc += 1
-        sn, _ = _soc_step_at(bt, j, w, soc, s0, inv_hs, ns)
         if not exclude:
             if sn < s0:
                 sn = s0
@@ -350,7 +364,7 @@ def kernels() -> dict:
 
     g = globals()
     g["prange"] = nb.prange
-    for name in ("_cell", "_lookup_v", "_p_index", "_soc_step_at", "_p_ok_at"):
+    for name in ("_cell", "_lookup_v", "_p_index", "_soc_step_at", "_p_ok_at", "_control_at"):
         g[name] = nb.njit(inline="always", cache=True)(g[name])
     g["_step_cost_at"] = nb.njit(cache=True)(g["_step_cost_at"])
     g["_backward_step_serial"] = nb.njit(cache=True)(g["_backward_step"])

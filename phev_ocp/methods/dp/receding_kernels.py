@@ -3,8 +3,8 @@ the SoC grid, and the first step evaluated at the actual (off-grid) state.
 
 Like :mod:`.kernels` they only do bookkeeping on tabulated model outputs (fuel, battery power,
 violated-bound counts per column; the battery table's ``soc_next`` and feasible power interval)
-and hold no equation of the model.  The off-grid helpers (``_soc_step_at``, ``_p_ok_at``,
-``_p_index``) are the full DP's own, so the first step of a horizon DP with ``H = N`` makes the
+and hold no equation of the model.  The off-grid helpers (``_control_at``, ``_p_index``) are
+the full DP's own, so the first step of a horizon DP with ``H = N`` makes the
 same choice as the full DP's forward pass.
 
 A window is a contiguous run of SoC nodes ``[off, off + n)`` of the global grid; a value row
@@ -120,21 +120,10 @@ def _first_step(soc, a, fuel, pb, pen, nextd, vnext, noff, bt, bt_p0, bt_inv_dp,
     for c in range(nc):
         out_cost[c] = np.inf
         out_soc[c] = soc
-        f = fuel[a * nc + c]
+        f, npc, sn = _control_at(soc, a * nc + c, fuel, pb, pen, bt, bt_p0, bt_inv_dp, p_lo, p_hi,
+                                 s0, inv_hs, ns, npn, exclude)
         if f == np.inf:
             continue
-        npc = 0 if exclude else int(pen[a * nc + c])
-        p = pb[a * nc + c]
-        if not _p_ok_at(p, soc, p_lo, p_hi, s0, inv_hs, ns):
-            if exclude:
-                continue
-            npc += 1
-        j, w, pout = _p_index(p, bt_p0, bt_inv_dp, npn)
-        if pout > 0:
-            if exclude:
-                continue
-            npc += 1
-        sn, _ = _soc_step_at(bt, j, w, soc, s0, inv_hs, ns)
         out_soc[c] = sn
         v = _interp_window(vnext[nextd[c]], noff, n_next, sn, s0, inv_hs)
         if v == np.inf and not exclude:
@@ -154,7 +143,7 @@ def kernels() -> dict:
     _dp.kernels()  # the full DP's off-grid helpers, compiled
     g = globals()
     g["prange"] = nb.prange
-    for name in ("_soc_step_at", "_p_ok_at", "_p_index"):
+    for name in ("_p_index", "_control_at"):
         g[name] = getattr(_dp, name)
     g["_interp_window"] = nb.njit(inline="always", cache=True)(g["_interp_window"])
     g["_window_step_serial"] = nb.njit(cache=True)(g["_window_step"])
