@@ -87,3 +87,35 @@ def test_the_parameter_set_carries_them_with_provenance(out):
     v = point_inputs(ext, speed_kmh=35.0, accel_mps2=0.3)
     assert float(ext.evaluate(x, u, v)["r_c"].ravel()[0]) == pytest.approx(found["values"]["rc_engine_on_fraction"],
                                                                            rel=1e-3)
+
+
+def test_a_stored_identification_is_reused_only_for_the_same_parameter_values(tmp_path, monkeypatch):
+    import shutil
+
+    from phev_ocp.commands import identify as ident
+    from phev_ocp.params import DEFAULT_PARAMS_FILE
+
+    base = load_params()
+    key = ident.identification_key(base)
+    # the same values from a copy elsewhere: the same key (the path is not what counts)
+    copy_dir = tmp_path / "copy"
+    shutil.copytree(DEFAULT_PARAMS_FILE.parent, copy_dir)
+    assert ident.identification_key(load_params(copy_dir / DEFAULT_PARAMS_FILE.name)) == key
+    # a changed value, or a changed table, from the same file: another key
+    changed = base.replace({"forward.engine_boost_free_torque_fraction": 0.5})
+    assert changed.source == base.source and ident.identification_key(changed) != key
+    table = copy_dir / "tables" / "engine_full_load.csv"
+    lines = table.read_text().splitlines()
+    head, first = lines[0], lines[1].split(",")
+    first[1] = repr(float(first[1]) * 1.01)  # max_torque_nm
+    table.write_text("\n".join([head, ",".join(first), *lines[2:]]) + "\n")
+    assert ident.identification_key(load_params(copy_dir / DEFAULT_PARAMS_FILE.name)) != key
+
+    calls = []
+    monkeypatch.setattr(ident, "identify", lambda params, quick=False: calls.append(params) or {"new": True})
+    stored = {"values": {"rc_engine_on_fraction": 0.4}, "quick": False, "key": key}
+    (tmp_path / "identify.json").write_text(json.dumps(stored))
+    assert ident.load_or_identify(tmp_path, base)["loaded_from"] == str(tmp_path / "identify.json")
+    assert ident.load_or_identify(tmp_path, changed) == {"new": True} and calls == [changed]
+    (tmp_path / "identify.json").write_text(json.dumps({**stored, "key": None}))  # made by older code
+    assert ident.load_or_identify(tmp_path, base) == {"new": True}

@@ -199,16 +199,59 @@ def identify(params=None, quick: bool = False, codegen: bool = True) -> dict:
     return {"values": values, "spread": spread, "defaults": defaults, "experiments": rows,
             "n_experiments": len(rows), "n_failed": sum(not r["ok"] for r in rows),
             "wall_s": time.perf_counter() - t0, "quick": quick, "params_source": params.source,
+            "key": identification_key(params),
             "reference_step_s": float(tr.rc_reference_step_s)}
+
+
+#: the code an identification runs through: a change to any of it makes a stored one stale
+_KEY_SOURCES = ("models", "plants", "commands/identify.py", "codegen.py")
+
+
+def identification_key(params) -> str:
+    """A hash of everything an identification depends on: every parameter value and table of
+    ``params`` (not the file's path) and the source of the models, the plants and this module."""
+    import dataclasses
+    import hashlib
+
+    from ..params import OPTIONAL_GROUPS, _GROUPS
+
+    h = hashlib.sha256()
+
+    def feed(name, value):
+        h.update(name.encode())
+        if dataclasses.is_dataclass(value):  # a table: its arrays, bit for bit
+            for f in dataclasses.fields(value):
+                h.update(np.ascontiguousarray(getattr(value, f.name), float).tobytes())
+        elif isinstance(value, np.ndarray):  # repr() elides the middle of a long array
+            h.update(np.ascontiguousarray(value, float).tobytes())
+        else:
+            h.update(repr(value).encode())
+
+    feed("gravity_m_per_s2", params.gravity_m_per_s2)
+    for gname in _GROUPS:
+        group = getattr(params, gname)
+        if group is None and gname in OPTIONAL_GROUPS:
+            feed(gname, None)
+            continue
+        for f in dataclasses.fields(group):
+            feed(f"{gname}.{f.name}", getattr(group, f.name))
+    root = Path(__file__).resolve().parent.parent
+    for rel in _KEY_SOURCES:
+        target = root / rel
+        for src in sorted(target.rglob("*.py")) if target.is_dir() else [target]:
+            h.update(str(src.relative_to(root)).encode())
+            h.update(src.read_bytes())
+    return h.hexdigest()[:32]
 
 
 def load_or_identify(folder: Path, params, quick: bool = False) -> dict:
     """The identification in ``folder/identify.json`` when it was made (not quick) from the same
-    parameter file as ``params``; otherwise a new one (:func:`identify`)."""
+    parameter values and code (:func:`identification_key`) as ``params``; otherwise a new one
+    (:func:`identify`)."""
     path = Path(folder) / "identify.json"
     if path.is_file() and not quick:
         found = json.loads(path.read_text())
-        if found.get("params_source") == params.source and not found.get("quick") and found.get("values"):
+        if found.get("key") == identification_key(params) and not found.get("quick") and found.get("values"):
             found["loaded_from"] = str(path)
             return found
     return identify(params, quick=quick)

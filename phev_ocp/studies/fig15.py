@@ -6,7 +6,7 @@ and each model's own prediction of SoC and fuel is compared with what FWD did.  
 twice: with the parameter set's estimated r_c and Delta t_idle, and with the values that
 ``phev-ocp identify`` extracts from FWD experiments (Appendix C), which is how the paper builds
 EXT-BWD: those of ``OUT/identify.json`` when ``phev-ocp identify --out OUT`` wrote it from the same
-parameter file, else a new identification.
+parameter values and code (``identification_key``), else a new identification.
 
 Writes ``fig15.md``, ``fig15.csv`` and ``fig15.png`` (default folder ``docs/results``);
 ``--fast`` uses ``dp_fast`` and the quick identification.
