@@ -47,3 +47,28 @@ def test_unknown_preset_and_parameter_are_named(tiny):
         build_controller("rb-ecms", options={"preset": "no_such_preset"})
     with pytest.raises(InputError, match="parameters"):
         calibrate("rb-ecms", str(tiny), "bwd", parameters=["k_soc"], max_evaluations=2)
+
+
+def test_dp_reference_objective_is_the_excess_over_dp_at_the_runs_own_final_soc(tiny):
+    """``reference="dp"``: every evaluation scores V_f / V_f*(SoC(t_f)) - 1 plus the band penalty
+    against a DP sweep (SoC_R +- band) solved once; the held-out cycle gets its own sweep."""
+    from phev_ocp.studies.table3 import interpolate_optimum
+
+    band = 0.01
+    cal = calibrate("rb-ecms", str(tiny), "bwd", parameters=["a_ek_g_per_kwh"], max_evaluations=2,
+                    soc_band=band, reference="dp", reference_preset="dp_fast", holdout=[str(tiny)])
+    (name, pts), = cal.dp_points.items()
+    assert len(pts) == 3 and all(p[1] >= 0 for p in pts)  # SoC_f 0.29, 0.30, 0.31
+    assert len(cal.history) >= 2
+    for rec in cal.history:
+        c = rec["cycles"][name]
+        opt, _ = interpolate_optimum([tuple(p) for p in pts], c["soc_final"])
+        assert c["excess_pct"] == pytest.approx(100 * (c["fuel_l"] / opt - 1))
+        over = max(0.0, abs(c["soc_final"] - 0.30) - band) / band
+        assert rec["objective"] == pytest.approx(c["excess_pct"] / 100 + 10.0 * over ** 2)
+    # the held-out run (here the same cycle) is the best point's run, scored against its own sweep
+    assert cal.holdout[name]["excess_pct"] == pytest.approx(cal.best["cycles"][name]["excess_pct"])
+    pre = cal.preset()["calibration"]
+    assert pre["reference"] == "dp" and pre["reference_preset"] == "dp_fast"
+    with pytest.raises(InputError, match="reference"):
+        calibrate("rb-ecms", str(tiny), "bwd", parameters=["a_ek_g_per_kwh"], reference="dpp")

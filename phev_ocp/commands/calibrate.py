@@ -27,6 +27,15 @@ class CalibrateCommand:
                                  "p_on_w, p_off_w, adapt_ti_s, adapt_k_s)")
         parser.add_argument("--adaptation", default="pi", choices=["pi", "none"],
                             help="the SoC adaptation of the calibrated controller (default pi)")
+        parser.add_argument("--reference", default="fuel", choices=["fuel", "dp"],
+                            help="the objective: fuel (eq. 41-corrected fuel with the start's slope, default) or "
+                                 "dp (excess over the DP optimum at each run's own SoC(t_f), a DP sweep of SoC_f "
+                                 "per cycle solved once)")
+        parser.add_argument("--reference-preset", default="dp_paper",
+                            help="DP solver preset of --reference dp (default dp_paper)")
+        parser.add_argument("--aggregate", default="mean", choices=["mean", "max"],
+                            help="with --reference dp and several cycles: mean (default) or max of the cycles' "
+                                 "objectives")
         parser.add_argument("--max-evaluations", type=int, default=80, help="closed-loop runs of the search")
         parser.add_argument("--soc-initial", type=float, default=0.30, help="initial SoC and SoC_R")
         parser.add_argument("--soc-band", type=float, default=0.01, help="charge-sustaining band of SoC(t_f)")
@@ -61,6 +70,7 @@ class CalibrateCommand:
 
         def show(i, rec):
             per = ", ".join(f"{c}: V_f {r['fuel_l']:.4f} L, SoC(t_f) {r['soc_final']:.4f} ({r['status']})"
+                            + (f", {r['excess_pct']:+.2f} % over DP" if "excess_pct" in r else "")
                             for c, r in rec["cycles"].items())
             note(f"calibrate: run {i}: J = {rec['objective']:.4f}; {per}")
 
@@ -72,13 +82,19 @@ class CalibrateCommand:
         cal = calibrate(args.strategy, args.cycle, args.model, parameters=names,
                         base_options=base, soc_initial=args.soc_initial,
                         soc_band=args.soc_band, max_evaluations=args.max_evaluations, callback=show,
-                        holdout=[c.strip() for c in args.holdout.split(",") if c.strip()])
+                        holdout=[c.strip() for c in args.holdout.split(",") if c.strip()],
+                        reference=args.reference, reference_preset=args.reference_preset, aggregate=args.aggregate)
         cycle_tag = "_".join(Path(c.strip()).stem for c in str(args.cycle).split(",") if c.strip())
         name = args.name or f"{args.strategy}_{cycle_tag}"
         dest = Path(args.out_dir) if args.out_dir else presets_dir()
         dest.mkdir(parents=True, exist_ok=True)
-        header = (f"# controller preset written by: phev-ocp calibrate ecms --cycle {args.cycle} --strategy "
-                  f"{args.strategy} --model {args.model}\n# load with: phev-ocp simulate --strategy {args.strategy} "
+        ref = (f" --reference dp --reference-preset {args.reference_preset} --aggregate {args.aggregate}"
+               if args.reference == "dp" else "")
+        hold = f" --holdout {args.holdout}" if args.holdout else ""
+        ref += f" --parameters {','.join(names)} --adaptation {args.adaptation}" + (
+            f" --start {args.start}" if args.start else "")
+        header = (f"# controller preset written by: phev-ocp calibrate ecms --cycle {args.cycle}{hold} --strategy "
+                  f"{args.strategy} --model {args.model}{ref}\n# load with: phev-ocp simulate --strategy {args.strategy} "
                   f"--set preset={name}\n")
         path = atomic_write_text(dest / f"{name}.yaml", header + yaml.safe_dump(_plain(cal.preset()), sort_keys=False))
         print(json.dumps({"preset": str(path), "options": _plain(cal.options), "objective_l": cal.objective,

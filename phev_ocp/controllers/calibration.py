@@ -15,6 +15,18 @@ constant for a run that is not ``ok``:
 (``Delta_V_f = -dV_f/dSoC(t_f) < 0``: a run ending above its reference is credited with the
 charge it keeps).
 
+With ``reference="dp"`` the objective is instead the excess over the DP optimum at the run's own
+final SoC, the figure ``phev-ocp reproduce table3`` reports: a DP sweep of ``SoC_f`` over
+``SoC_R +- band`` (0.01 steps) per cycle, solved once per calibration with the DP preset
+``reference_preset`` on the same plant model and inputs, and ``V_f*(SoC(t_f))`` interpolated over
+the DP's achieved final SoCs (:func:`phev_ocp.studies.table3.interpolate_optimum`):
+
+    ``J = V_f / V_f*(SoC(t_f)) - 1 + penalty (max(0, |SoC(t_f) - SoC_R| - band) / band)^2``
+
+(the same band penalty, relative to fuel as above; no eq. 41 runs).  Several cycles then combine
+as the mean (or, ``aggregate="max"``, the largest) of the cycles' ``J_c``, which are already
+relative.
+
 A small problem (a cycle head, two parameters, a few evaluations) runs in seconds; a full
 HDUDDS calibration of seven parameters takes about 60-100 runs.
 """
@@ -65,7 +77,14 @@ class Calibration:
     n_evaluations : int
     wall_s : float
     history : list of dict
-        Every evaluation (options, objective, fuel, SoC(t_f), status).
+        Every evaluation (options, objective, fuel, SoC(t_f), status; ``excess_pct`` per cycle
+        with ``reference="dp"``).
+    holdout : dict
+        The held-out cycles' runs (with ``excess_pct`` when ``reference="dp"``).
+    reference, reference_preset, aggregate : str
+        The objective (:func:`calibrate`).
+    dp_points : dict
+        Per cycle, the DP sweep's ``(SoC_N, V_f*)`` points of ``reference="dp"``.
     """
 
     strategy: str
@@ -84,18 +103,29 @@ class Calibration:
     history: list = field(default_factory=list)
     holdout: dict = field(default_factory=dict)
     delta_v_f_l_per_cycle: dict = field(default_factory=dict)
+    reference: str = "fuel"
+    reference_preset: str = ""
+    aggregate: str = "mean"
+    dp_points: dict = field(default_factory=dict)
 
     def preset(self) -> dict:
         """The preset file's content (:mod:`phev_ocp.controllers.presets`)."""
         return {"strategy": self.strategy, "options": dict(self.options),
                 "calibration": {"cycle": self.cycle, "model": self.model, "objective_l": self.objective,
                                 "fuel_l": self.best["fuel_l"], "soc_final": self.best["soc_final"],
-                                "delta_v_f_l_per_soc": self.delta_v_f_l, "n_evaluations": self.n_evaluations,
+                                **({"delta_v_f_l_per_soc": self.delta_v_f_l} if self.reference == "fuel" else {}),
+                                "n_evaluations": self.n_evaluations,
                                 "initial_objective_l": self.initial_objective, "optimizer": "Nelder-Mead",
                                 "message": self.message,
+                                **({"reference": "dp", "reference_preset": self.reference_preset,
+                                    "objective_kind": "excess over DP at the run's own SoC(t_f) + band penalty",
+                                    "dp_points": self.dp_points}
+                                   if self.reference == "dp" else {}),
                                 **({"per_cycle": self.best.get("cycles", {}),
-                                    "delta_v_f_l_per_soc_per_cycle": self.delta_v_f_l_per_cycle,
-                                    "objective": "mean over the cycles of J_c / J_c(start)"}
+                                    **({"delta_v_f_l_per_soc_per_cycle": self.delta_v_f_l_per_cycle}
+                                       if self.reference == "fuel" else {}),
+                                    "objective": ("mean over the cycles of J_c / J_c(start)" if self.reference == "fuel"
+                                                  else f"{self.aggregate} over the cycles of J_c")}
                                    if "," in self.cycle else {}),
                                 **({"held_out": self.holdout} if self.holdout else {})}}
 
@@ -139,7 +169,8 @@ def calibrate(strategy: str, cycle="hdudds", model: str = "ext-bwd", *,
               soc_initial: float = 0.30, soc_band: float = 0.01, penalty: float = 10.0,
               max_evaluations: int = 80, params=None, inputs=None,
               correction_offsets: Sequence[float] = (-0.02, 0.0, 0.02),
-              holdout: Sequence[str] = (),
+              holdout: Sequence[str] = (), reference: str = "fuel", reference_preset: str = "dp_paper",
+              aggregate: str = "mean",
               callback: Callable[[int, dict], None] | None = None) -> Calibration:
     """Search ``parameters`` of controller ``strategy`` on ``cycle`` (see module docstring).
 
@@ -169,6 +200,13 @@ def calibrate(strategy: str, cycle="hdudds", model: str = "ext-bwd", *,
     holdout : sequence of str
         Cycles not used by the search; the best point is run on them once and reported
         (:attr:`Calibration.holdout`), the cross-validation figure.
+    reference : {"fuel", "dp"}
+        The objective: eq. 41-corrected fuel (``fuel``) or the excess over the DP optimum at the
+        run's own SoC(t_f) (``dp``; see module docstring).
+    reference_preset : str
+        The DP solver preset of ``reference="dp"`` (``solvers/NAME.yaml`` or a path).
+    aggregate : {"mean", "max"}
+        How several cycles' objectives combine with ``reference="dp"``.
     callback : callable, optional
         ``callback(i, record)`` after every evaluation (progress).
 
@@ -199,6 +237,10 @@ def calibrate(strategy: str, cycle="hdudds", model: str = "ext-bwd", *,
             raise InputError("calibrate", "parameters", n, "names of: " + ", ".join(PARAMETERS))
     if not names:
         raise InputError("calibrate", "parameters", "", "at least one of: " + ", ".join(PARAMETERS))
+    if reference not in ("fuel", "dp"):
+        raise InputError("calibrate", "reference", reference, "fuel or dp")
+    if aggregate not in ("mean", "max"):
+        raise InputError("calibrate", "aggregate", aggregate, "mean or max")
     cycles = _cycle_list(cycle)
     if not cycles:
         raise InputError("calibrate", "cycle", cycle, "one or more cycle names or CSV paths")
@@ -213,14 +255,19 @@ def calibrate(strategy: str, cycle="hdudds", model: str = "ext-bwd", *,
     soc_r = float(base["soc_reference"])
     t0 = time.perf_counter()
 
+    dp_refs: dict = {}
+
     def case(cyc, inp=None):
-        """(plant, cycle name) of one cycle."""
+        """(plant, cycle name) of one cycle; with ``reference="dp"`` its DP sweep too."""
         if inp is None:
             pm = build_model(model, params)
             inp = external_inputs(pm, load_cycle(cyc))
         else:
             pm = build_model(model, params, float(inp.time_s[1] - inp.time_s[0]) if inp.n_steps > 1 else 1.0)
-        return BackwardPlant(pm, inp), inp.cycle_name
+        plant = BackwardPlant(pm, inp)
+        if reference == "dp":
+            dp_refs[inp.cycle_name] = dp_reference(pm, inp, soc_initial, soc_r, soc_band, reference_preset)
+        return plant, inp.cycle_name
 
     cases = [case(c, inputs) for c in cycles]
     plant_model = cases[0][0].model
@@ -241,25 +288,33 @@ def calibrate(strategy: str, cycle="hdudds", model: str = "ext-bwd", *,
                 o["p_off_w"] = 0.95 * p_on
         return o
 
-    def objective_of(res, slope) -> float:
+    def objective_of(res, slope, name=None) -> float:
         s = res.summary
         if res.status != "ok" or not math.isfinite(s.get("fuel_l", float("nan"))):
             return 1e3
         dev = s["soc_final"] - soc_r
         over = max(0.0, abs(dev) - soc_band) / soc_band
+        if reference == "dp":
+            return float(excess_over_dp(dp_refs[name], s["fuel_l"], s["soc_final"]) + penalty * over ** 2)
         return float(s["fuel_l"] - slope * dev + s["fuel_l"] * penalty * over ** 2)
 
     slopes, r0s = [], []
     for plant, name in cases:
         r0 = simulate(first, plant, start, soc_target=soc_r, desc=f"calibrate: {name} initial run")
-        corr = soc_corrected_fuel(lambda sr: build(dict(base, soc_reference=sr)), plant, start, soc_r, r0,
-                                  correction_offsets)
-        # the marginal fuel of stored charge, dV_f/dSoC(t_f) = -Delta_V_f of eq. 41 (> 0)
-        slope = -float(corr["fuel_corr_delta_v_f_l"])
-        slopes.append(slope if math.isfinite(slope) and slope > 0 else 0.0)
+        if reference == "dp":  # the DP curve replaces the eq. 41 slope
+            slopes.append(0.0)
+        else:
+            corr = soc_corrected_fuel(lambda sr: build(dict(base, soc_reference=sr)), plant, start, soc_r, r0,
+                                      correction_offsets)
+            # the marginal fuel of stored charge, dV_f/dSoC(t_f) = -Delta_V_f of eq. 41 (> 0)
+            slope = -float(corr["fuel_corr_delta_v_f_l"])
+            slopes.append(slope if math.isfinite(slope) and slope > 0 else 0.0)
         r0s.append(r0)
-    j0s = [objective_of(r, sl) for r, sl in zip(r0s, slopes)]
-    scale = [j if 0 < j < 1e3 else 1.0 for j in j0s]
+    j0s = [objective_of(r, sl, n) for r, sl, (_, n) in zip(r0s, slopes, cases)]
+    # eq. 41 fuels are in litres: relative to the start's, so a long cycle does not outweigh a short
+    # one; excesses over DP are relative already
+    scale = [j if (0 < j < 1e3 and reference == "fuel") else 1.0 for j in j0s]
+    combine = np.max if (aggregate == "max" and reference == "dp") else np.mean
     multi = len(cases) > 1
     history: list[dict] = []
 
@@ -268,8 +323,8 @@ def calibrate(strategy: str, cycle="hdudds", model: str = "ext-bwd", *,
         for (plant, name), sl, sc in zip(cases, slopes, scale):
             res = simulate(build(opts), plant, start, soc_target=soc_r,
                            desc=f"calibrate: run {len(history)} {name}")
-            per.append((name, res, objective_of(res, sl)))
-        j = float(np.mean([pj / sc for (_, _, pj), sc in zip(per, scale)])) if multi else per[0][2]
+            per.append((name, res, objective_of(res, sl, name)))
+        j = float(combine([pj / sc for (_, _, pj), sc in zip(per, scale)])) if multi else per[0][2]
         return j, per
 
     def record(opts, j, per) -> dict:
@@ -279,14 +334,17 @@ def calibrate(strategy: str, cycle="hdudds", model: str = "ext-bwd", *,
                "fuel_l": float(sum(r.summary.get("fuel_l", float("nan")) for _, r, _ in per)),
                "soc_final": per[0][1].summary.get("soc_final"),
                "cycles": {name: {"objective": pj, "fuel_l": r.summary.get("fuel_l"),
-                                 "soc_final": r.summary.get("soc_final"), "status": r.status}
+                                 "soc_final": r.summary.get("soc_final"), "status": r.status,
+                                 **({"excess_pct": 100.0 * excess_over_dp(dp_refs[name], r.summary.get("fuel_l"),
+                                                                          r.summary.get("soc_final"))}
+                                    if name in dp_refs else {})}
                           for name, r, pj in per}}
         history.append(rec)
         if callback is not None:
             callback(len(history), rec)
         return rec
 
-    j0 = float(np.mean([j / sc for j, sc in zip(j0s, scale)])) if multi else j0s[0]
+    j0 = float(combine([j / sc for j, sc in zip(j0s, scale)])) if multi else j0s[0]
     record(dict(base), j0, [(name, r, j) for (_, name), r, j in zip(cases, r0s, j0s)])
     z0 = np.array([_to_unit(n, default_value(n, first)) for n in names])
 
@@ -314,6 +372,9 @@ def calibrate(strategy: str, cycle="hdudds", model: str = "ext-bwd", *,
         res = simulate(build(best_opts), plant, start, soc_target=soc_r, desc=f"calibrate: held-out {name}")
         held[name] = {"fuel_l": res.summary.get("fuel_l"), "soc_final": res.summary.get("soc_final"),
                       "status": res.status, "n_engine_on": res.summary.get("n_engine_on")}
+        if name in dp_refs:
+            held[name]["excess_pct"] = 100.0 * excess_over_dp(dp_refs[name], res.summary.get("fuel_l"),
+                                                              res.summary.get("soc_final"))
     best_opts.pop("soc_reference", None)
     r_init = history[0]
     return Calibration(strategy=strategy, cycle=",".join(n for _, n in cases), model=plant_model.name,
@@ -325,4 +386,51 @@ def calibrate(strategy: str, cycle="hdudds", model: str = "ext-bwd", *,
                                 "status": r_init["status"], "cycles": r_init["cycles"]},
                        delta_v_f_l=-slopes[0], n_evaluations=len(history), wall_s=time.perf_counter() - t0,
                        message=str(opt.message), history=history, holdout=held,
-                       delta_v_f_l_per_cycle={n: -sl for (_, n), sl in zip(cases, slopes)})
+                       delta_v_f_l_per_cycle={n: -sl for (_, n), sl in zip(cases, slopes)},
+                       reference=reference, aggregate=aggregate, reference_preset=reference_preset if reference == "dp" else "",
+                       dp_points={n: [list(p) for p in r["points"]] for n, r in dp_refs.items()})
+
+
+def dp_reference(model, inputs, soc_initial: float, soc_reference: float, soc_band: float,
+                 preset: str = "dp_paper") -> dict:
+    """The DP optimum ``V_f*`` over ``SoC_f`` on one cycle: a sweep over ``SoC_R +- band`` (the
+    grid of :func:`phev_ocp.studies.table3.sweep_targets`) with DP preset ``preset`` from the
+    closed loops' start (engine off, gear 1), on the same model and external inputs.
+
+    A target no sequence reaches within every bound is solved again with eq. 39's penalty, as
+    ``reproduce table3`` does.  Returns ``{"points": [(SoC_N, V_f*), ...], "runs": [...]}``.
+    """
+    from ..problem import Problem, load_solver_preset, make_solver
+    from ..registry import SOLVERS
+    from ..studies.table3 import sweep_targets
+
+    slv_preset = load_solver_preset(preset, source="calibrate --reference-preset")
+    prob = Problem(name=f"calibrate_{inputs.cycle_name}", source="calibrate", cycle=None, model=model,
+                   inputs=inputs, soc_initial=float(soc_initial), soc_final=float(soc_reference),
+                   solver=slv_preset)
+    solvers = [make_solver(prob)]
+    if slv_preset.options.get("constraints", "exclude") != "penalty":
+        solvers.append(SOLVERS.get(slv_preset.method).from_options(
+            {**slv_preset.options, "constraints": "penalty"}, slv_preset.source))
+    points, runs = [], []
+    # the band's edges and its middle: runs outside the band are priced by the band penalty, so the
+    # curve's linear extension beyond them is enough
+    for sf in sweep_targets([soc_reference - soc_band, soc_reference + soc_band], soc_reference):
+        for slv in solvers:
+            res = slv.solve(prob.with_soc_final(sf))
+            if "fuel_l" in res.summary and res.trajectory:
+                points.append((float(res.summary["soc_final"]), float(res.summary["fuel_l"])))
+                break
+        runs.append({"soc_f_target": sf, "status": res.status, "fuel_l": res.summary.get("fuel_l"),
+                     "soc_final": res.summary.get("soc_final")})
+    return {"points": points, "runs": runs}
+
+
+def excess_over_dp(ref: dict, fuel_l, soc_final) -> float:
+    """``V_f / V_f*(SoC(t_f)) - 1`` against a :func:`dp_reference` curve (nan without one)."""
+    from ..studies.table3 import interpolate_optimum
+
+    if fuel_l is None or soc_final is None or not math.isfinite(float(fuel_l)):
+        return float("nan")
+    opt, _ = interpolate_optimum(ref["points"], float(soc_final))
+    return float(fuel_l) / opt - 1.0 if math.isfinite(opt) and opt > 0 else float("nan")
