@@ -1,7 +1,15 @@
 """Shared test helpers."""
 from __future__ import annotations
 
+import os
+
 from phev_ocp.cycles import BUILTIN_CYCLES, load_cycle
+
+#: scope of the fixtures that build a model.  Under the mutation check
+#: (tests/mutation/run_mutmut.sh sets PHEV_OCP_MUTATION) every test builds its own: mutmut runs a
+#: mutant against the tests it saw reach the mutated function, and a model built once per module
+#: is seen by the module's first test only.
+MODEL_SCOPE = "function" if os.environ.get("PHEV_OCP_MUTATION") else "module"
 
 
 def builtin_cycle_head(tmp_path_factory, name: str, seconds: int):

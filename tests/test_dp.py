@@ -447,3 +447,16 @@ def test_regression_against_stored_csv():
                 assert new[k] == int(old[k]), (case, k)
             else:
                 assert str(new[k]) == old[k], (case, k)
+
+
+def test_dp_reports_the_recursion_threads(tiny_csv):
+    """``recursion_threads`` (read by the DP benchmark study): the option's thread count, and for
+    ``threads: 0`` every core; the value function names its model and cycle."""
+    import os
+
+    for threads, want in ((1, 1), (0, os.cpu_count() or 1)):
+        p = tiny_problem(tiny_csv, "bwd", 5, threads=threads)
+        res, vf = DPSolver.from_options(p.solver.options).solve_with_value(p)
+        assert res.status == "ok", res.message
+        assert res.metadata["recursion_threads"] == want
+        assert vf.metadata == {"model": "bwd", "cycle": p.inputs.cycle_name}

@@ -16,23 +16,25 @@ from phev_ocp.models import MARGIN_NAMES, build_model
 from phev_ocp.models.components import RPM
 from phev_ocp.params import load_params
 
+from conftest import MODEL_SCOPE
+
 P = load_params()
 IO = P.vehicle.final_drive_ratio
 H = np.array(P.gearbox.gear_ratios)
 RW = P.vehicle.wheel_radius_m
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope=MODEL_SCOPE)
 def bwd():
     return build_model("bwd")
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope=MODEL_SCOPE)
 def ext():
     return build_model("ext-bwd")
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope=MODEL_SCOPE)
 def ext_no_madd():
     return build_model("ext-bwd", P.replace({"transient.include_m_add_flag": 0}))
 
@@ -488,7 +490,7 @@ TRANSITION_CASES = {
 }
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope=MODEL_SCOPE)
 def ext_half_step():
     return build_model("ext-bwd", dt_s=0.5)
 
@@ -572,3 +574,304 @@ def test_eq4_fuel_is_fuel_map_at_node(bwd, gear):
     r = one(bwd, [0.3], bwd.u_vector(tau, 1, gear), [2000.0, w_e / (IO * H[gear - 1]), w_e / (IO * H[gear - 1])])
     assert r["omega_e_radps"] == pytest.approx(w_e, rel=1e-12)
     assert r["fuel_kg"] == pytest.approx(f.z[i, j] * 1e-3 / 3600.0 * bwd.dt_s, rel=1e-9)
+
+
+def test_output_index_names_the_step_outputs(bwd, ext):
+    for m in (bwd, ext):
+        names = m.step.name_out()
+        assert [m.output_index(n) for n in names] == list(range(len(names)))
+
+
+# ------------------------------------------------------------ the electric shift map (eq. 9) ---------
+def _eq9_gear(bwd, omega_w, tau_w, soc=0.5):
+    """Eq. 9 at one (speed, torque) node, worked out gear by gear: the model evaluated once per
+    gear with the engine off; the gear of least ``P_batt + I^2 R`` among those within the M/G
+    torque and speed limits, else (none is) the one of largest M/G torque margin among those
+    within the speed limit (build_shift_map's docstring)."""
+    gears = np.arange(1, H.size + 1)
+    r = bwd.evaluate(np.full((1, H.size), soc), bwd.encoder.u(0.0, 0.0, gears),
+                     np.tile([[tau_w], [omega_w], [omega_w]], H.size))
+    tq, sp = r["margins"][MARGIN_NAMES.index("mg_torque_max_nm")], r["margins"][MARGIN_NAMES.index("mg_speed_max_radps")]
+    cost = r["p_batt_w"].ravel() + r["p_batt_loss_w"].ravel()
+    ok = (tq >= 0) & (sp >= 0)
+    return int(gears[ok][np.argmin(cost[ok])] if ok.any() else gears[sp >= 0][np.argmax(tq[sp >= 0])])
+
+
+def test_eq9_electric_shift_map_known_answers(bwd):
+    """build_shift_map on a 3 x 3 grid: the grid spans standstill to the wheel speed at which the
+    top gear spins the M/G at its limit, and -25 to 25 kN m; every node below the top speed is
+    eq. 9 worked out gear by gear (the top row: the xfail test below)."""
+    from phev_ocp.models.inputs import build_shift_map
+
+    sm = build_shift_map(bwd, n_speed=3, n_torque=3)
+    w_max = P.mg.max_speed_rpm * RPM / (IO * H[-1])
+    np.testing.assert_allclose(sm.omega_w_radps, [0.0, w_max / 2, w_max], rtol=1e-12)
+    np.testing.assert_array_equal(sm.tau_w_nm, [-25000.0, 0.0, 25000.0])
+    np.testing.assert_array_equal(sm.ratios, H)
+    assert sm.gear.shape == (3, 3)
+    for i, j in itertools.product(range(2), range(3)):
+        assert sm.gear[i, j] == _eq9_gear(bwd, sm.omega_w_radps[i], sm.tau_w_nm[j]), (i, j)
+    # by hand: at standstill without torque every gear costs the same (the auxiliaries): gear 1.
+    # At half the top speed only h <= 2 h_12 (gears 10-12) keeps the M/G within its speed, and no
+    # gear delivers 25 kN m; in the M/G's constant-power range the torque margin, roughly
+    # P_max / omega_mg - tau_w / (i_o h) = (P_max / omega_w - tau_w) / (i_o h) < 0, is the largest
+    # in the lowest of those gears, 10.
+    assert (sm.gear[0, 1], sm.gear[1, 2]) == (1, 10)
+    assert set(np.flatnonzero(H <= 2 * H[-1]) + 1) == {10, 11, 12}
+
+
+def test_eq9_electric_shift_map_top_speed_with_an_exact_final_drive():
+    """With i_o = 4 and h_12 = 1 (exact in binary) the map's top wheel speed runs the M/G in gear
+    12 exactly at its limit (speed margin 0), the only gear within it: eq. 9 takes gear 12 there,
+    within the torque limit (-25 kN m, 0) or as the only fallback within speed (25 kN m)."""
+    from phev_ocp.models.inputs import build_shift_map
+
+    assert H[-1] == 1.0
+    sm = build_shift_map(build_model("bwd", P.replace({"vehicle.final_drive_ratio": 4.0})), n_speed=3, n_torque=3)
+    assert sm.omega_w_radps[-1] == P.mg.max_speed_rpm * RPM / 4.0
+    assert sm.gear[2].tolist() == [12, 12, 12]
+
+
+def test_eq9_electric_shift_map_top_speed_is_the_top_gear(bwd):
+    """At the top wheel speed of the map the top gear runs the M/G exactly at its limit, the only
+    gear that does not exceed it: eq. 9 must take gear 12 there (within torque, or as the only
+    fallback within speed), and the map's lookup beyond it (about 118 km/h and faster) too."""
+    from phev_ocp.models.inputs import build_shift_map
+
+    sm = build_shift_map(bwd, n_speed=3, n_torque=3)
+    assert sm.gear[2].tolist() == [12, 12, 12]
+
+
+# ------------------------------------------------------------ mode screen and candidates (modes.py) ---------
+def test_mode_screen_and_candidates_known_answers(bwd):
+    """At standstill, at 15 rad/s at the wheel and beyond the top gear's M/G speed limit: the
+    usable gears worked out by hand from the raw limits (M/G speed io h omega_w <= its maximum;
+    engine on also idle <= io h omega_w <= engine maximum, P2: the engine turns with the M/G)."""
+    from phev_ocp.models.modes import candidates, screen_modes, torque_fractions
+
+    rpm = math.pi / 30.0
+    w_mg, w_idle, w_e = P.mg.max_speed_rpm * rpm, P.engine.idle_speed_rpm * rpm, P.engine.max_speed_rpm * rpm
+    omega_w = [0.0, 15.0, 1.5 * w_mg / (IO * H[-1])]
+    v = np.array([[500.0, 800.0, 0.0], omega_w, omega_w])
+    s = screen_modes(bwd, v)
+    for k, w in enumerate(omega_w):
+        off = [g for g in range(1, 13) if IO * H[g - 1] * w <= w_mg]
+        on = [g for g in range(1, 13) if w_idle <= IO * H[g - 1] * w <= min(w_e, w_mg)]
+        assert s.engine_off_gears(k).tolist() == off, k
+        assert s.engine_on_gears(k).tolist() == on, k
+    assert (s.engine_off_gears(1).tolist(), s.engine_on_gears(1).tolist()) == (list(range(6, 13)), list(range(7, 13)))
+    assert s.engine_on_gears(0).size == 0 and s.engine_off_gears(2).size == 0
+    # every output at every (engine status, gear, step); the M/G speed is io h omega_w
+    assert s.outputs["fuel_kg"].shape == (2, 12, 3) and s.outputs["margins"].shape == (len(MARGIN_NAMES), 2, 12, 3)
+    np.testing.assert_allclose(s.outputs["omega_mg_radps"][1, :, 1], IO * H * 15.0, rtol=1e-12)
+    np.testing.assert_allclose(s.outputs["omega_mg_radps"][0, :, 2], IO * H * omega_w[2], rtol=1e-12)
+    # the full-load torque of the engine-on gears: positive, and the candidates take fractions of it
+    tmax = s.engine_max_torque_nm[6:, 1]
+    assert (tmax > 0).all()
+    c = candidates(s, 1, 3)
+    assert c.engine_on.tolist() == [0] * 7 + [1] * 18
+    assert c.gear.tolist() == list(range(6, 13)) + [g for g in range(7, 13) for _ in range(3)]
+    np.testing.assert_allclose(c.tau_eR_nm, np.r_[np.zeros(7), np.outer(tmax, [0.0, 0.5, 1.0]).ravel()], rtol=1e-12)
+    # no mode at all: every gear with the engine off, unless the caller wants none
+    c = candidates(s, 2, 3)
+    assert (c.gear.tolist(), c.engine_on.tolist(), c.tau_eR_nm.tolist()) == (list(range(1, 13)), [0] * 12, [0.0] * 12)
+    assert candidates(s, 2, 3, all_gears_if_none=False).size == 0
+    np.testing.assert_array_equal(torque_fractions(5), [0.0, 0.25, 0.5, 0.75, 1.0])
+    np.testing.assert_array_equal(torque_fractions(5, include_zero=False), [0.25, 0.5, 0.75, 1.0])
+
+
+# ------------------------------------------------------------ delivery check and the cycle's inputs (inputs.py) ---------
+def test_delivery_check_is_the_best_mode_of_the_model_in_chunks(bwd):
+    """A wheel torque is deliverable when, in some gear, the engine at full load or the electric
+    drive keeps every delivery bound (the model evaluated mode by mode here); ``many`` gives the
+    same answers whatever its chunk size."""
+    from phev_ocp.models.inputs import DELIVERY_BOUNDS, DeliveryCheck
+
+    check = DeliveryCheck(bwd)
+    soc = P.battery.soc_min_fraction
+    rows = [MARGIN_NAMES.index(b) for b in DELIVERY_BOUNDS]
+    gears = np.arange(1, 13)
+    w = 15.0
+    tau = np.array([2000.0, 8000.0, 12000.0, 16000.0, 20000.0, 30000.0])
+
+    def best_mode_ok(t):
+        v = np.tile([[t], [w], [w]], 12)
+        full = bwd.evaluate(np.full((1, 12), soc), bwd.encoder.u(0.0, 1, gears), v)["margins"]
+        tmax = full[MARGIN_NAMES.index("engine_torque_max_nm")]  # full-load torque at tau_eR = 0
+        on = bwd.evaluate(np.full((1, 12), soc), bwd.encoder.u(tmax, 1, gears), v)["margins"]
+        off = bwd.evaluate(np.full((1, 12), soc), bwd.encoder.u(0.0, 0, gears), v)["margins"]
+        return bool(((on[rows] >= -1e-9).all(axis=0) | (off[rows] >= -1e-9).all(axis=0)).any())
+
+    want = [best_mode_ok(t) for t in tau]
+    assert True in want and False in want  # the torques span the limit
+    assert check.many(tau, np.full(6, w), np.full(6, w)).tolist() == want
+    assert check.many(tau, np.full(6, w), np.full(6, w), chunk=4).tolist() == want
+    assert [check(t, w, w) for t in tau] == want
+
+
+def test_external_inputs_refuse_a_cycle_at_another_step():
+    from phev_ocp.cycles import Cycle
+    from phev_ocp.errors import InputError
+    from phev_ocp.models.inputs import external_inputs
+
+    cyc = Cycle("half-second", np.arange(5) * 0.5, np.zeros(5), np.zeros(5), source="half.csv")
+    with pytest.raises(InputError, match=r"^half\.csv: time step = 0\.5: the model's time step 1 s "
+                                         r"\(load the cycle with dt_s=1\)$"):
+        external_inputs(build_model("bwd"), cyc)
+
+
+def test_external_inputs_cut_an_undeliverable_acceleration_to_the_largest_deliverable(bwd, ext):
+    """0 -> 20 m/s in one second cannot be delivered: step 1 is cut to the largest acceleration
+    the powertrain delivers (bisection: deliverable there, not 1 % above), the speed lags behind
+    the cycle, and the demand stays what the cycle asked for."""
+    from phev_ocp.cycles import Cycle
+    from phev_ocp.models.inputs import DeliveryCheck, external_inputs
+
+    speed = np.array([0.0, 0.0, 20.0, 20.0, 20.0, 20.0])
+    e = external_inputs(bwd, Cycle("jump", np.arange(6.0), speed, np.zeros(6)))
+    road, rw = bwd.components.road_load, P.vehicle.wheel_radius_m
+    assert e.saturated[1] and not e.saturated[0]
+    a = e.accel_mps2[1]
+    assert 0.0 < a < 20.0
+    vm = 0.5 * a
+    assert e.v[0, 1] == pytest.approx(float(road(vm, a, 0.0, 0.0)), rel=1e-9)
+    assert e.demand_tau_w_nm[1] == pytest.approx(float(road(10.0, 20.0, 0.0, 0.0)), rel=1e-9)
+    check = DeliveryCheck(bwd)
+    assert check(float(road(vm, a, 0.0, 0.0)), vm / rw, 0.0)
+    assert not check(float(road(0.5 * 1.01 * a, 1.01 * a, 0.0, 0.0)), 0.5 * 1.01 * a / rw, 0.0)
+    assert e.speed_deficit_kmh > 0.0
+    # EXT-BWD: the cut step's wheel torque includes eq. 30's m_add of the shift map's gear
+    e = external_inputs(ext, Cycle("jump", np.arange(6.0), speed, np.zeros(6)))
+    a = e.accel_mps2[1]
+    assert e.saturated[1] and 0.0 < a < 20.0 and e.m_add_kg[1] > 0.0
+    assert e.v[0, 1] == pytest.approx(float(road(0.5 * a, a, 0.0, e.m_add_kg[1])), rel=1e-9)
+
+
+def test_external_inputs_known_answers_at_half_second_steps():
+    """v_k of a deliverable ramp at T_d = 0.5 s worked out from the samples: the step's mean speed
+    (s_k + s_k+1) / 2, acceleration (s_k+1 - s_k) / T_d, the mean grade, the road load of eq. 1 at
+    them; omega_prev is the step before's mean speed (step 0: its own).  Then a jump of 20 m/s^2,
+    which the powertrain cannot deliver: cut to the largest acceleration it delivers."""
+    from phev_ocp.cycles import Cycle
+    from phev_ocp.models.inputs import DeliveryCheck, external_inputs
+
+    m = build_model("bwd", dt_s=0.5)
+    road, rw = m.components.road_load, P.vehicle.wheel_radius_m
+    speed, grade = np.array([0.0, 1.0, 2.0, 2.5, 2.5]), np.array([0.0, 0.01, 0.02, 0.02, 0.0])
+    e = external_inputs(m, Cycle("ramp", np.arange(5) * 0.5, speed, grade))
+    vm, a, g = [0.5, 1.5, 2.25, 2.5], [2.0, 2.0, 1.0, 0.0], [0.005, 0.015, 0.02, 0.01]
+    np.testing.assert_allclose(e.speed_mps, vm, rtol=1e-12)
+    np.testing.assert_allclose(e.accel_mps2, a, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(e.grade_rad, g, rtol=1e-12)
+    np.testing.assert_allclose(e.v[0], [float(road(*z, 0.0)) for z in zip(vm, a, g)], rtol=1e-9)
+    np.testing.assert_allclose(e.v[1], np.array(vm) / rw, rtol=1e-12)
+    np.testing.assert_allclose(e.v[2], np.array([0.5, 0.5, 1.5, 2.25]) / rw, rtol=1e-12)
+    np.testing.assert_array_equal(e.time_s, [0.0, 0.5, 1.0, 1.5])
+    assert e.cycle_name == "ramp" and e.n_steps == 4
+    assert e.distance_km == pytest.approx(sum(vm) * 0.5 / 1000.0, rel=1e-12)
+    assert not e.saturated.any() and e.speed_deficit_kmh == 0.0
+    # the jump: step 1 is cut, the achieved speed follows the cut acceleration
+    e = external_inputs(m, Cycle("jump", np.arange(6) * 0.5, np.array([0.0, 0.0, 10.0, 10.0, 10.0, 10.0]), np.zeros(6)))
+    a1 = e.accel_mps2[1]
+    assert e.saturated[1] and 0.0 < a1 < 20.0
+    assert e.speed_mps[1] == pytest.approx(0.25 * a1, rel=1e-12)
+    check = DeliveryCheck(m)
+    assert check(float(road(0.25 * a1, a1, 0.0, 0.0)), 0.25 * a1 / rw, 0.0)
+    assert not check(float(road(0.25 * 1.01 * a1, 1.01 * a1, 0.0, 0.0)), 0.25 * 1.01 * a1 / rw, 0.0)
+    np.testing.assert_allclose(e.v[2, 1:], e.v[1, :-1], rtol=1e-12)
+    # every step, cut or not, is driven from where the step before ended: the achieved speed
+    # integrates the accelerations, and each step's torque is the road load at its own motion
+    achieved = np.r_[0.0, np.cumsum(e.accel_mps2) * 0.5]
+    np.testing.assert_allclose(e.speed_mps, 0.5 * (achieved[:-1] + achieved[1:]), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(e.v[0], [float(road(w, acc, 0.0, 0.0)) for w, acc in zip(e.speed_mps, e.accel_mps2)],
+                               rtol=1e-9)
+    lag = np.array([0.0, 0.0, 10.0, 10.0, 10.0, 10.0]) - achieved
+    assert e.speed_deficit_kmh == pytest.approx(lag.max() * 3.6, rel=1e-9) and lag.max() > 0.0
+
+
+def test_external_inputs_back_on_a_changing_cycle_after_a_cut(bwd):
+    """After the cut steps of a jump the bus is back on the cycle at sample 4 (step 3 brakes to it)
+    and follows the deceleration to the end: from there on every step is the cycle's own."""
+    from phev_ocp.cycles import Cycle
+    from phev_ocp.models.inputs import external_inputs
+
+    speed = np.array([0.0, 0.0, 10.0, 10.0, 8.0, 6.0, 4.0, 2.0])
+    e = external_inputs(bwd, Cycle("jump-and-stop", np.arange(8.0), speed, np.zeros(8)))
+    assert e.saturated[1] and not e.saturated[3:].any()
+    achieved3 = 2.0 * e.speed_mps[2] - 2.0 * e.speed_mps[1]  # sample 3 from the mean speeds (sample 1 is 0)
+    assert 8.0 < achieved3 < 10.0
+    assert e.accel_mps2[3] == pytest.approx(8.0 - achieved3, rel=1e-9)
+    np.testing.assert_allclose(e.speed_mps[4:], [7.0, 5.0, 3.0], rtol=1e-12)
+    np.testing.assert_allclose(e.accel_mps2[4:], [-2.0] * 3, rtol=1e-12)
+
+
+# ------------------------------------------------------------ the signature and its encoder ---------
+def test_signature_names_units_and_run_time_defaults(bwd, ext):
+    gears = tuple((f"gear_{j}", "-") for j in range(1, 13))
+    v = (("tau_w_nm", "N m"), ("omega_w_radps", "rad/s"), ("omega_w_prev_radps", "rad/s"))
+    s = ext.signature
+    assert s.x == (("soc", "-"), ("engine_on_prev", "-")) + tuple((f"gear_prev_{j}", "-") for j in range(1, 13))
+    assert s.u == (("tau_eR_nm", "N m"), ("engine_on", "-")) + gears + (("brake_w_nm", "N m"),)
+    assert s.v == v and bwd.signature.v == v
+    assert s.p == (("aux_power_w", "W", 0.0), ("rc_scale", "-", 1.0), ("dyn_loss_scale", "-", 1.0),
+                   ("engine_inertia_scale", "-", 1.0))
+    np.testing.assert_array_equal(ext.default_p(), [P.battery.aux_power_w, 1.0, 1.0, 1.0])
+    assert bwd.signature.x == (("soc", "-"),) and bwd.signature.u == ext.signature.u
+
+
+def test_encoder_columns_of_scalars_arrays_and_nothing(ext):
+    enc = ext.encoder
+    assert enc.x(0.3).shape == (14,) and enc.u(10.0, 1, 3).shape == (15,)
+    X = enc.x([0.3, 0.4], 1, 2)  # arrays broadcast against scalars: one column each
+    np.testing.assert_array_equal(X[:, 1], np.r_[0.4, 1.0, np.eye(12)[1]])
+    assert X.shape == (14, 2)
+    U = enc.u([10.0, 20.0], 1, 3)
+    np.testing.assert_array_equal(U[:, 1], np.r_[20.0, 1.0, np.eye(12)[2], 0.0])
+    assert enc.u([], [], []).shape == (15, 0) and enc.x([], [], []).shape == (14, 0)
+
+
+def test_rounded_engine_curves_round_their_interior_corners():
+    """``Components(kink_width=k)``: the engine's full-load and drag curves are rounded at every
+    interior node like any 1-D curve (the corner moves by |slope change| * width * ln 2, width = k
+    times the shortest step), not only clamped at their ends."""
+    from phev_ocp.models.components import Components
+
+    k = 0.02
+    exact, smooth = Components(P), Components(P, kink_width=k)
+    for curve, name in ((P.engine.full_load_torque_nm, "engine_max_torque"), (P.engine.drag_torque_nm, "engine_drag_torque")):
+        x, y = np.asarray(curve.x, float), np.asarray(curve.y, float)
+        width = k * np.min(np.diff(x))
+        slopes = np.diff(y) / np.diff(x)
+        f_exact, f_smooth = getattr(exact, name), getattr(smooth, name)
+        assert np.any(np.diff(slopes) != 0.0)
+        for i in range(1, x.size - 1):
+            shift = abs(float(f_smooth(x[i] * RPM)) - float(f_exact(x[i] * RPM)))
+            assert shift == pytest.approx(abs(slopes[i] - slopes[i - 1]) * width * math.log(2), rel=1e-6, abs=1e-12), (name, i)
+
+
+def test_step_function_names_name_the_generated_c(bwd, ext):
+    """``phev-ocp model KIND --codegen DIR`` writes ``<step name>.c``: step_bwd.c, step_ext_bwd.c."""
+    assert (bwd.step.name(), ext.step.name()) == ("step_bwd", "step_ext_bwd")
+    assert bwd.step.name_in() == ext.step.name_in() == ["x", "u", "v", "p"]
+
+
+def test_eq27_range_sync_known_answer_into_the_low_range(ext):
+    # 10 -> 4: only the range stage changes (r2 -> r1); the new gear's range ratio is not 1 here
+    w, wp = 8.0, 8.5
+    r = _ext_point(ext, 0, 10, 0, 4, w, wp, tau_eR=0.0)
+    rr = P.gearbox.range_ratios
+    i_mg3 = P.mg.inertia_kgm2 + P.inertias.clutch_disc_kgm2 + P.inertias.input_shaft_kgm2 + P.inertias.countershaft_kgm2
+    i_mg2 = i_mg3 * (H[3] / rr[0]) ** 2 + P.inertias.mainshaft_kgm2
+    assert rr[0] != 1.0
+    assert r["e_sync_r_j"] == pytest.approx(0.5 * i_mg2 * (IO * rr[0] * w - IO * rr[1] * wp) ** 2, rel=1e-12)
+
+
+def test_engine_braking_cut_delivers_no_engine_torque_while_braking():
+    """With ``transient.engine_braking_cut_flag = 1`` EXT-BWD delivers no engine torque in a step
+    whose wheel torque is negative (sec. 3.3.1) and the whole reference otherwise (engine stays on,
+    same gear: no torque reduction)."""
+    cut = build_model("ext-bwd", P.replace({"transient.engine_braking_cut_flag": 1}))
+    braking = _ext_point(cut, 1, 6, 1, 6, 20.0, 20.0, tau_eR=300.0, tau_w=-1500.0)
+    driving = _ext_point(cut, 1, 6, 1, 6, 20.0, 20.0, tau_eR=300.0, tau_w=1500.0)
+    assert (braking["tau_e_nm"], braking["delta_tau_e_nm"]) == (0.0, 300.0)
+    assert driving["tau_e_nm"] == pytest.approx(300.0, rel=1e-12)

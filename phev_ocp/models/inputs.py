@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .components import Components
+from .modes import MARGIN_TOL
 from .powertrain import Model, build_model
 from .signature import MARGIN_NAMES
 
@@ -190,9 +191,11 @@ def build_shift_map(bwd: Model, n_speed: int = 61, n_torque: int = 81, soc: floa
     m = res["margins"]
     tq = m[MARGIN_NAMES.index("mg_torque_max_nm")]
     sp = m[MARGIN_NAMES.index("mg_speed_max_radps")]
-    feasible = (tq >= 0) & (sp >= 0)
+    # the map's top speed runs the top gear exactly at the M/G's limit: a margin of -6e-14 there is
+    # round-off, not overspeed (without the tolerance no gear qualified and the fallback took gear 1)
+    feasible = (tq >= -MARGIN_TOL) & (sp >= -MARGIN_TOL)
     cost = np.where(feasible, cost, np.inf).reshape(W.shape)
-    fallback = np.where(sp >= 0, tq, -np.inf).reshape(W.shape)
+    fallback = np.where(sp >= -MARGIN_TOL, tq, -np.inf).reshape(W.shape)
     gear = np.where(np.isfinite(cost).any(axis=2), np.argmin(cost, axis=2), np.argmax(fallback, axis=2)) + 1
     return ShiftMap(ws, ts, gear.astype(int), comp.ratios.copy())
 

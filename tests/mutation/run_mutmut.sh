@@ -7,7 +7,10 @@
 # WORKDIR (default: a new /tmp/phev_ocp_mutation.XXXXXX) holds a snapshot of the tree and mutmut's
 # state: a second run in the same folder resumes on the same snapshot and only runs unchecked mutants.  MUTANT_GLOBs select mutants, e.g.
 # 'phev_ocp.results.*'; by default the modules of docs/testing.md.  Environment:
-# MUTMUT_WALL (default 40m) caps the wall time, MUTMUT_CHILDREN (default 1) the parallel mutants.
+# MUTMUT_WALL (default 40m) caps the wall time, MUTMUT_CHILDREN (default 1) the parallel mutants,
+# MUTMUT_SAMPLE (a fraction, e.g. 0.1) runs a stratified random sample of the default selection
+# (tests/mutation/sample.py, seed MUTMUT_SEED, default 21) instead of all of it; MUTMUT_NICE (default
+# 19) is the niceness.
 # The run is niced; the numba kernels run as plain Python (NUMBA_DISABLE_JIT=1) so that mutmut's
 # trampolines can reach inside them, and without a C compiler (the CasADi VM).
 set -uo pipefail
@@ -34,13 +37,32 @@ if [ $# -eq 0 ]; then
            'phev_ocp.methods.dp.solver.xǁDPSolverǁ_backward__mutmut_*'
 fi
 cd "$work" || exit 1
-export NUMBA_DISABLE_JIT=1 PHEV_OCP_CACHE="$work/cache" MPLBACKEND=Agg PHEV_OCP_FAST_FIRST=1
+export NUMBA_DISABLE_JIT=1 PHEV_OCP_CACHE="$work/cache" MPLBACKEND=Agg PHEV_OCP_FAST_FIRST=1 PHEV_OCP_MUTATION=1
 echo "mutation run in $work (log: $work/run.log)"
 # without a C compiler (CC and PATH below) the DP tabulates in the CasADi VM (the same numbers,
 # tests/test_codegen.py), so a mutant of the model does not cost a compilation of the tabulation
-nice -n 19 env CC=no-such-compiler PATH="$(dirname "$mutmut")" "$(command -v timeout)" --signal=INT \
-    "${MUTMUT_WALL:-40m}" "$mutmut" run --max-children "${MUTMUT_CHILDREN:-1}" "$@" > "$work/run.log" 2>&1
+run() {
+    nice -n "${MUTMUT_NICE:-19}" env CC=no-such-compiler PATH="$(dirname "$mutmut")" "$(command -v timeout)" --signal=INT \
+        "${MUTMUT_WALL:-40m}" "$mutmut" run --max-children "${MUTMUT_CHILDREN:-1}" "$@" >> "$work/run.log" 2>&1
+}
+if [ -n "${MUTMUT_SAMPLE:-}" ]; then
+    # mutmut generates the mutants (and its test statistics) on a run that selects none of them
+    [ -d "$work/mutants" ] || run 'phev_ocp.no_such_module.*'
+    "$mutmut" results --all true 2>/dev/null \
+        | python "$repo/tests/mutation/sample.py" --fraction "$MUTMUT_SAMPLE" --seed "${MUTMUT_SEED:-21}" \
+        > "$work/sample.txt" || exit 2
+    echo "sample: $(wc -l < "$work/sample.txt") mutants ($work/sample.txt)"
+    mapfile -t names < "$work/sample.txt"
+    set -- "${names[@]}"
+fi
+run "$@"
 echo "mutmut exit $?"
-"$mutmut" results --all true > "$work/results.txt" 2>/dev/null
-grep -c ': killed' "$work/results.txt" | sed 's/^/killed: /'
-grep -v ': killed' "$work/results.txt"
+"$mutmut" results --all true > "$work/results_all.txt" 2>/dev/null
+if [ -n "${MUTMUT_SAMPLE:-}" ]; then  # the sample's lines only
+    awk -F': ' 'NR==FNR {s[$1]; next} {n = $1; gsub(/^ +/, "", n); if (n in s) print}' \
+        "$work/sample.txt" "$work/results_all.txt" > "$work/results.txt"
+else
+    cp "$work/results_all.txt" "$work/results.txt"
+fi
+awk -F': ' '{print $2}' "$work/results.txt" | sort | uniq -c
+grep -v -e ': killed' -e ': not checked' "$work/results.txt"
