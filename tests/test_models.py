@@ -113,14 +113,18 @@ def test_eq26_splitter_sync_known_answer(ext):
     assert r["e_sync_r_j"] == 0.0 and r["e_mg_sync_j"] == 0.0
 
 
-def test_eq27_range_sync_known_answer(ext):
-    # 4 -> 10: only the range stage changes (s2m2r1 -> s2m2r2)
+@pytest.mark.parametrize("gear_prev, gear", [(4, 10), (10, 4)])
+def test_eq27_range_sync_known_answer(ext, gear_prev, gear):
+    # 4 <-> 10: only the range stage changes (s2m2r1 <-> s2m2r2); into gear 4 the new gear's range
+    # ratio is not 1, so the mainshaft speed's use of it shows
     w, wp = 8.0, 8.5
-    r = _ext_point(ext, 0, 4, 0, 10, w, wp, tau_eR=0.0)
+    r = _ext_point(ext, 0, gear_prev, 0, gear, w, wp, tau_eR=0.0)
     rr = P.gearbox.range_ratios
+    r_new, r_old = (rr[1], rr[0]) if gear == 10 else (rr[0], rr[1])
+    assert rr[0] != 1.0
     i_mg3 = P.mg.inertia_kgm2 + P.inertias.clutch_disc_kgm2 + P.inertias.input_shaft_kgm2 + P.inertias.countershaft_kgm2
-    i_mg2 = i_mg3 * (H[9] / rr[1]) ** 2 + P.inertias.mainshaft_kgm2
-    expected = 0.5 * i_mg2 * (IO * rr[1] * w - IO * rr[0] * wp) ** 2
+    i_mg2 = i_mg3 * (H[gear - 1] / r_new) ** 2 + P.inertias.mainshaft_kgm2
+    expected = 0.5 * i_mg2 * (IO * r_new * w - IO * r_old * wp) ** 2
     assert r["e_sync_r_j"] == pytest.approx(expected, rel=1e-12)
     assert r["e_sync_s_j"] == 0.0 and r["e_mg_sync_j"] == 0.0
 
@@ -853,17 +857,6 @@ def test_step_function_names_name_the_generated_c(bwd, ext):
     """``phev-ocp model KIND --codegen DIR`` writes ``<step name>.c``: step_bwd.c, step_ext_bwd.c."""
     assert (bwd.step.name(), ext.step.name()) == ("step_bwd", "step_ext_bwd")
     assert bwd.step.name_in() == ext.step.name_in() == ["x", "u", "v", "p"]
-
-
-def test_eq27_range_sync_known_answer_into_the_low_range(ext):
-    # 10 -> 4: only the range stage changes (r2 -> r1); the new gear's range ratio is not 1 here
-    w, wp = 8.0, 8.5
-    r = _ext_point(ext, 0, 10, 0, 4, w, wp, tau_eR=0.0)
-    rr = P.gearbox.range_ratios
-    i_mg3 = P.mg.inertia_kgm2 + P.inertias.clutch_disc_kgm2 + P.inertias.input_shaft_kgm2 + P.inertias.countershaft_kgm2
-    i_mg2 = i_mg3 * (H[3] / rr[0]) ** 2 + P.inertias.mainshaft_kgm2
-    assert rr[0] != 1.0
-    assert r["e_sync_r_j"] == pytest.approx(0.5 * i_mg2 * (IO * rr[0] * w - IO * rr[1] * wp) ** 2, rel=1e-12)
 
 
 def test_engine_braking_cut_delivers_no_engine_torque_while_braking():

@@ -352,7 +352,7 @@ GAP_MUTATIONS = {
     "signature-torque-unit": (_SIG, 'v = (("tau_w_nm", "N m"),', 'v = (("tau_w_nm", "n m"),', _SIGNATURE),
     "eq27-mainshaft-speed-over-range-ratio": ("phev_ocp/models/powertrain.py", "omega_ms = io * omega_w * ca.dot(g, rr)",
                                               "omega_ms = io * omega_w / ca.dot(g, rr)",
-                                              ["tests/test_models.py::test_eq27_range_sync_known_answer_into_the_low_range"]),
+                                              ["tests/test_models.py::test_eq27_range_sync_known_answer"]),
     "engine-braking-cut-no-else": ("phev_ocp/models/powertrain.py", "braking_cut = ca.if_else(tau_w < 0, 0.0, 1.0)",
                                    "braking_cut = ca.if_else(tau_w < 0, 0.0, )",
                                    ["tests/test_models.py::test_engine_braking_cut_delivers_no_engine_torque_while_braking"]),
