@@ -72,3 +72,20 @@ def test_dp_reference_objective_is_the_excess_over_dp_at_the_runs_own_final_soc(
     assert pre["reference"] == "dp" and pre["reference_preset"] == "dp_fast"
     with pytest.raises(InputError, match="reference"):
         calibrate("rb-ecms", str(tiny), "bwd", parameters=["a_ek_g_per_kwh"], reference="dpp")
+
+
+def test_no_dp_reference_is_a_failed_calibration_and_writes_no_preset(tiny, tmp_path, monkeypatch, capsys):
+    """A DP reference with no solution scores every run as failed (never a NaN in the search),
+    and the command exits 1 with one line and no preset."""
+    from phev_ocp.controllers import calibration
+
+    monkeypatch.setattr(calibration, "dp_reference", lambda *a, **k: {"points": [], "runs": []})
+    cal = calibrate("rb-ecms", str(tiny), "bwd", parameters=["a_ek_g_per_kwh"], max_evaluations=2,
+                    reference="dp")
+    assert cal.objective == 1e3 and all(h["objective"] == 1e3 for h in cal.history)
+    rc = main(["--quiet", "calibrate", "ecms", "--cycle", str(tiny), "--strategy", "rb-ecms", "--model", "bwd",
+               "--parameters", "a_ek_g_per_kwh", "--max-evaluations", "2", "--reference", "dp",
+               "--out-dir", str(tmp_path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and list(tmp_path.iterdir()) == []
+    assert err[-1].startswith("phev-ocp: calibrate: the DP reference (dp_paper) found no solution on")

@@ -46,6 +46,7 @@ class CalibrateCommand:
 
     def run(self, args) -> int:
         import json
+        import sys
         from pathlib import Path
 
         import yaml
@@ -84,6 +85,11 @@ class CalibrateCommand:
                         soc_band=args.soc_band, max_evaluations=args.max_evaluations, callback=show,
                         holdout=[c.strip() for c in args.holdout.split(",") if c.strip()],
                         reference=args.reference, reference_preset=args.reference_preset, aggregate=args.aggregate)
+        missing = [c for c, pts in cal.dp_points.items() if not pts] if args.reference == "dp" else []
+        if missing:  # every run scored as failed: no preset from that
+            print(f"phev-ocp: calibrate: the DP reference ({args.reference_preset}) found no solution on "
+                  f"{', '.join(missing)}; no preset written", file=sys.stderr)
+            return 1
         cycle_tag = "_".join(Path(c.strip()).stem for c in str(args.cycle).split(",") if c.strip())
         name = args.name or f"{args.strategy}_{cycle_tag}"
         dest = Path(args.out_dir) if args.out_dir else presets_dir()

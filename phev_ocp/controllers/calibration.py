@@ -295,7 +295,9 @@ def calibrate(strategy: str, cycle="hdudds", model: str = "ext-bwd", *,
         dev = s["soc_final"] - soc_r
         over = max(0.0, abs(dev) - soc_band) / soc_band
         if reference == "dp":
-            return float(excess_over_dp(dp_refs[name], s["fuel_l"], s["soc_final"]) + penalty * over ** 2)
+            excess = excess_over_dp(dp_refs[name], s["fuel_l"], s["soc_final"])
+            # no DP optimum to compare with is a failed evaluation, never a NaN in the search
+            return float(excess + penalty * over ** 2) if math.isfinite(excess) else 1e3
         return float(s["fuel_l"] - slope * dev + s["fuel_l"] * penalty * over ** 2)
 
     slopes, r0s = [], []
