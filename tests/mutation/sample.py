@@ -23,7 +23,8 @@ DEFAULT = ("phev_ocp.models.*", "phev_ocp.results.*", "phev_ocp.closed_loop.x_so
            "phev_ocp.methods.dp.solver.xǁDPSolverǁ_backward__mutmut_*")
 #: outside the check: the forward model is the validation plant, checked by its own tests
 #: (tests/test_forward*.py: energy closure, tracking, transients), whose runs are too slow for a
-#: per-mutant test subset (docs/testing.md)
+#: per-mutant test subset (docs/testing.md).  pyproject.toml's ``do_not_mutate`` keeps mutmut from
+#: generating these; the filter keeps the sample the same on a list that still has them.
 EXCLUDE = ("phev_ocp.models.forward.*",)
 
 
