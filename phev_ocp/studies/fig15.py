@@ -202,7 +202,7 @@ def reproduce_fig15(args) -> int:
     lines = [",".join(cols)] + [",".join(_csv(r[c]) for c in cols) for r in rows]
     atomic_write_text(out / "fig15.csv", "\n".join(lines) + "\n")
     plot_fig15(all_runs, out / "fig15.png")
-    atomic_write_text(out / "fig15.md", markdown(rows, found, preset, wall) + _kept_findings(out / "fig15.md"))
+    atomic_write_text(out / "fig15.md", markdown(rows, found, preset, wall) + kept_findings(out / "fig15.md"))
     print(f"wrote {out / 'fig15.md'}, fig15.csv, fig15.png ({wall / 60:.1f} min)")
     for r in rows:
         print(f"{r['cycle']:14s} {r['run']:11s} fuel {r['fuel_err_pct']:+6.2f} %  SoC(tf) {r['soc_err_pct']:+6.2f} %  "
@@ -210,8 +210,9 @@ def reproduce_fig15(args) -> int:
     return 0
 
 
-def _kept_findings(path: Path) -> str:
-    """The hand-written ``## Findings`` section of an existing ``fig15.md`` (kept on a rewrite)."""
+def kept_findings(path: Path) -> str:
+    """The hand-written ``## Findings`` section of an existing results page such as ``fig15.md``
+    (kept on a rewrite)."""
     if not path.is_file():
         return ""
     text = path.read_text()

@@ -99,7 +99,7 @@ def reproduce_table4(args) -> int:
     from ..params import load_params
     from ..progress import note
     from ..registry import CONTROLLERS, load_plugins
-    from .fig15 import identified_overrides
+    from .fig15 import identified_overrides, kept_findings
 
     load_plugins()
     fast = bool(getattr(args, "fast", False))
@@ -124,6 +124,6 @@ def reproduce_table4(args) -> int:
     lines = [",".join(cols)] + [",".join("" if r.get(c) is None else str(r[c]).replace(",", ";") for c in cols)
                                 for r in rows]
     atomic_write_text(out / "table4.csv", "\n".join(lines) + "\n")
-    atomic_write_text(out / "table4.md", markdown(rows, found, fast, wall))
+    atomic_write_text(out / "table4.md", markdown(rows, found, fast, wall) + kept_findings(out / "table4.md"))
     print(f"wrote {out / 'table4.md'} and {out / 'table4.csv'} ({wall / 60:.1f} min)")
     return 0
