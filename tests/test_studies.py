@@ -30,29 +30,60 @@ def docs_untouched():
     assert _docs_state() == before, "a study wrote into docs/"
 
 
-def test_reproduce_table2_tiny(tmp_path, monkeypatch, docs_untouched):
+#: an identification the studies get instead of running FWD experiments: constants far enough
+#: from the estimated ones that a row which ignored them would show it
+FAKE_IDENTIFIED = {"rc_engine_on_fraction": 0.9, "rc_engine_on_shift_m_fraction": 0.95,
+                   "rc_engine_on_shift_no_m_fraction": 0.9, "rc_shift_m_fraction": 0.95,
+                   "rc_shift_no_m_fraction": 0.9, "time_to_idle_s": 0.6}
+
+
+@pytest.fixture
+def fake_identification(monkeypatch):
+    from phev_ocp.commands import identify
+    from phev_ocp.params import load_params
+
+    tr = load_params().transient
+    found = {"values": dict(FAKE_IDENTIFIED), "defaults": {k: float(getattr(tr, k)) for k in FAKE_IDENTIFIED},
+             "n_experiments": 7, "quick": True}
+    calls = []
+    monkeypatch.setattr(identify, "load_or_identify", lambda folder, params, quick=False: calls.append(quick) or found)
+    return calls
+
+
+def _identified_sets():
+    return {f"param_overrides.transient.{k}": v for k, v in FAKE_IDENTIFIED.items()}
+
+
+def test_reproduce_table2_tiny(tmp_path, monkeypatch, docs_untouched, fake_identification):
     from phev_ocp.studies import table2
 
     monkeypatch.setattr(table2, "CYCLES", ("manhattan",))
     monkeypatch.setattr(table2, "PROBLEM_SETS", {"horizon_steps": 30})
     out = tmp_path / "t2"
     assert main(["--quiet", "reproduce", "table2", "--fast", "--out", str(out)]) == 0
+    assert fake_identification == [True]  # --fast: the quick identification
     assert sorted(p.name for p in out.iterdir()) == ["table2.csv", "table2.md"]
     rows = list(csv.DictReader((out / "table2.csv").open()))
     assert [(r["cycle"], r["model"], r["status"]) for r in rows] == [("manhattan", "bwd", "ok"),
-                                                                      ("manhattan", "ext-bwd", "ok")]
-    # the table's numbers are the solves' own: the same problem solved directly
+                                                                      ("manhattan", "ext-bwd", "ok"),
+                                                                      ("manhattan", "ext-bwd-id", "ok")]
+    # the table's numbers are the solves' own: the same problems solved directly, the identified
+    # row with the identified constants
     from phev_ocp.problem import load_problem, problems_dir, solve
 
-    res = solve(load_problem(problems_dir() / "manhattan_ext_bwd.yaml", {"solver": "dp_fast", "horizon_steps": 30}))
-    r = rows[1]
-    assert float(r["fuel_l"]) == pytest.approx(res.summary["fuel_l"], abs=5e-5)
-    assert (int(r["n_engine_on"]), int(r["n_gear_shifts"])) == (res.summary["n_engine_on"], res.summary["n_gear_shifts"])
-    assert float(r["fuel_l"]) > float(rows[0]["fuel_l"]) * (1 - 1e-6)  # EXT-BWD never below BWD
-    assert "manhattan" in (out / "table2.md").read_text()
+    for r, extra in ((rows[1], {}), (rows[2], _identified_sets())):
+        res = solve(load_problem(problems_dir() / "manhattan_ext_bwd.yaml",
+                                 {"solver": "dp_fast", "horizon_steps": 30, **extra}))
+        assert float(r["fuel_l"]) == pytest.approx(res.summary["fuel_l"], abs=5e-5)
+        assert (int(r["n_engine_on"]), int(r["n_gear_shifts"])) == (res.summary["n_engine_on"], res.summary["n_gear_shifts"])
+        assert float(r["fuel_l"]) > float(rows[0]["fuel_l"]) * (1 - 1e-6)  # EXT-BWD never below BWD
+    assert rows[2]["fuel_l"] != rows[1]["fuel_l"]
+    md = (out / "table2.md").read_text()
+    assert "| manhattan | EXT-BWD (identified) | ok" in md
+    assert "| transient.rc_shift_m_fraction | 0.840 | 0.950 |" in md
 
 
-def test_reproduce_table3_tiny(tmp_path, monkeypatch, docs_untouched):
+def test_reproduce_table3_tiny(tmp_path, monkeypatch, docs_untouched, fake_identification):
     """Table 3 on one cycle cut to 60 steps: every row is a real closed loop on the plant (status
     ok, no bound left), the DP column is the solve's own, and the excess is computed from it."""
     from phev_ocp.problem import load_problem, problems_dir, solve
@@ -77,6 +108,20 @@ def test_reproduce_table3_tiny(tmp_path, monkeypatch, docs_untouched):
         assert r["excess_pct"] == pytest.approx(100.0 * (r["fuel_l"] / r["dp_fuel_at_soc_l"] - 1.0))
     csv_rows = list(csv.DictReader((out / "table3.csv").open()))
     assert [r["strategy"] for r in csv_rows if r["cycle"] == "manhattan"][:3] == [s for s, _ in table3.STRATEGIES]
+    # the identified section: the same rows on EXT-BWD with the identified constants, its own DP
+    ident = rep["identified"]["cycles"]["manhattan"]
+    assert rep["identified"]["values"] == FAKE_IDENTIFIED
+    assert [r["strategy"] for r in ident["strategies"]] == [v[0] for v in table3._variants("manhattan", presets=False)]
+    assert all(r["status"] == "ok" and r["n_violating_steps"] == 0 for r in ident["strategies"])
+    assert not ident["bwd_plant"] and not ident["ecms_dp_lambda"]
+    res_id = solve(load_problem(problems_dir() / "manhattan_ext_bwd.yaml",
+                                {"solver": "dp_fast", "horizon_steps": 60, **_identified_sets()}))
+    assert ident["dp_at_target"]["fuel_l"] == pytest.approx(res_id.summary["fuel_l"], rel=1e-9)
+    assert ident["dp_at_target"]["fuel_l"] != pytest.approx(c["dp_at_target"]["fuel_l"], rel=1e-6)
+    for r in ident["strategies"]:
+        assert r["excess_pct"] == pytest.approx(100.0 * (r["fuel_l"] / r["dp_fuel_at_soc_l"] - 1.0))
+    assert {r["ext_bwd_constants"] for r in csv_rows} == {"estimated", "identified"}
+    assert "## On the identified EXT-BWD" in (out / "table3.md").read_text()
 
 
 def test_bench_ecms_tiny(tmp_path, monkeypatch, docs_untouched, capsys):

@@ -41,13 +41,13 @@ engine:
   inertia_kgm2: {value: 3.09, status: estimated, ref: "V: 1.3 + 0.41 + 0.27*5.1 L (incl. flywheel and clutch)"}
   fuel_density_kg_per_l: {value: 0.836, status: public, ref: "F"}
   mean_bsfc_g_per_kwh: {value: 195, status: paper, ref: "P App. A, mean A_ek for ECMS"}
-  full_load_table: {value: ../../../work/main/phev_ocp/data/tables/engine_full_load.csv, status: public, ref: "M scaled to 177 kW / 918 Nm (plateau and 2200 rpm rating estimated)"}
-  fuel_map_table: {value: ../../../work/main/phev_ocp/data/tables/engine_fuel_map_grid.csv, status: public, ref: "M scaled to D5K240; cells above full load extrapolated and flagged"}
+  full_load_table: {value: ../../phev_ocp/data/tables/engine_full_load.csv, status: public, ref: "M scaled to 177 kW / 918 Nm (plateau and 2200 rpm rating estimated)"}
+  fuel_map_table: {value: ../../phev_ocp/data/tables/engine_fuel_map_grid.csv, status: public, ref: "M scaled to D5K240; cells above full load extrapolated and flagged"}
 
 mg:
   inertia_kgm2: {value: 1.0, status: estimated, ref: "rotor of a 1200 Nm PM machine (range 0.5-1.5)"}
-  limits_table: {value: ../../../work/main/phev_ocp/data/tables/mg_limits.csv, status: public, ref: "E1 150 kW / 1200 Nm"}
-  power_map_table: {value: ../../../work/main/phev_ocp/data/tables/mg_efficiency_map.csv, status: public, ref: "N scaled to 150 kW / 1200 Nm, electric power incl. inverter"}
+  limits_table: {value: ../../phev_ocp/data/tables/mg_limits.csv, status: public, ref: "E1 150 kW / 1200 Nm"}
+  power_map_table: {value: ../../phev_ocp/data/tables/mg_efficiency_map.csv, status: public, ref: "N scaled to 150 kW / 1200 Nm, electric power incl. inverter"}
 
 battery:
   cells_in_series_count: {value: 192, status: derived, ref: "19 kWh / (30 Ah * 3.3 V)"}
@@ -58,7 +58,7 @@ battery:
   soc_min_fraction: {value: 0.15, status: public, ref: "S (VECTO generic OVC-HEV window)"}
   soc_max_fraction: {value: 0.85, status: public, ref: "S"}
   aux_power_w: {value: 0.0, status: estimated, ref: "paper models none; ~3 kW is typical (set it to study it)"}
-  cell_table: {value: ../../../work/main/phev_ocp/data/tables/battery_cell.csv, status: public, ref: "B: A123 LFP scaled to 30 Ah; r_ohm = 10-s resistance"}
+  cell_table: {value: ../../phev_ocp/data/tables/battery_cell.csv, status: public, ref: "B: A123 LFP scaled to 30 Ah; r_ohm = 10-s resistance"}
 
 inertias:
   clutch_disc_kgm2: {value: 0.10, status: estimated, ref: "SOURCES Estimated"}

@@ -91,137 +91,159 @@ def interpolate_optimum(points: list[tuple[float, float]], soc: float) -> tuple[
 
 @REPRODUCE.register("table3")
 def reproduce_table3(args) -> int:
-    from ..controllers.ecms import EcmsDpLambda, dp_lambda_along_path
+    from ..commands import identify
     from ..cycles import BUILTIN_CYCLES
     from ..errors import project_root
     from ..fileio import atomic_write_text
-    from ..plants.backward import BackwardPlant
-    from ..problem import load_problem, make_solver
-    from ..progress import note
-    from ..registry import CONTROLLERS, SOLVERS, load_plugins
-    from ..closed_loop import simulate, soc_corrected_fuel
+    from ..params import load_params
+    from ..registry import load_plugins
+    from .fig15 import identified_overrides
 
     load_plugins()
     preset = "dp_fast" if args.fast else "dp_paper"
     out = Path(args.out) if args.out else project_root() / "docs" / "results"
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    report = {"dp_preset": preset, "cycles": {}}
+    found = identify.load_or_identify(out, load_params(), quick=bool(args.fast))
+    ident = {f"param_overrides.{k}": v for k, v in identified_overrides(found).items()}
+    report = {"dp_preset": preset, "cycles": {},
+              "identified": {"values": found["values"], "defaults": found["defaults"],
+                             "n_experiments": found.get("n_experiments"), "quick": bool(found.get("quick")),
+                             "cycles": {}}}
     for cyc in CYCLES or sorted(BUILTIN_CYCLES):
-        prob_path = project_root() / "problems" / f"{cyc}_ext_bwd.yaml"
-        prob = load_problem(prob_path, {"solver": preset, **PROBLEM_SETS})
-        model, inputs = prob.model, prob.inputs
-        plant, start = BackwardPlant(model, inputs), model.encoder.state_of(prob.x0())
-        soc_r = prob.soc_initial
-
-        def closed_loop_row(key, name, label, opts):
-            cls = CONTROLLERS.get(name)
-            shared = model if cls.model_kind == model.name else None
-
-            def make(sr, cls=cls, shared=shared, opts=opts):
-                return cls(params=model.params, options={**opts, "soc_reference": sr}, model=shared)
-
-            res = simulate(make(soc_r), plant, start, method=name, soc_target=soc_r, desc=f"{cyc} {key}")
-            corr = soc_corrected_fuel(make, plant, start, soc_r, res)
-            s = res.summary
-            return {"strategy": key, "label": label, "status": res.status, "fuel_l": s["fuel_l"],
-                    "soc_final": s["soc_final"], "n_engine_on": s["n_engine_on"],
-                    "n_gear_shifts": s["n_gear_shifts"], "n_violating_steps": s["n_violating_steps"],
-                    "n_saturated_steps": s["n_saturated_steps"],
-                    "n_plant_saturated_steps": s.get("n_plant_saturated_steps", 0),
-                    "speed_deficit_kmh": s["speed_deficit_kmh"],
-                    "fuel_corr_l": corr["fuel_corr_l"], "delta_v_f_l": corr["fuel_corr_delta_v_f_l"],
-                    "step_ms_median": res.metadata["step_time_ms_median"],
-                    "soc_t": res.trajectory["soc"].tolist(), "time_s": res.trajectory["time_s"].tolist()}
-
-        rows = [closed_loop_row(*v) for v in _variants(cyc, presets=False)]
-        targets = sweep_targets([r["soc_final"] for r in rows], prob.soc_final)
-        solver = make_solver(prob)
-        penalty_solver = None
-        dp_pts, dp_runs, lam_ctrls = [], [], []
-        for sf in targets:
-            note(f"table3: {cyc} DP ({preset}) SoC_f = {sf:.2f}")
-            t0 = time.perf_counter()
-            p_sf = prob.with_soc_final(sf)
-            at_target = abs(sf - prob.soc_final) < 1e-9
-            dres, vf, mode = None, None, prob.solver.options.get("constraints", "exclude")
-            for attempt in ("preset", "penalty"):
-                if attempt == "penalty":
-                    # eq. 39 as in the paper: violated bounds cost K_g instead of being excluded.
-                    # Used only when no sequence keeps every bound (EXT-BWD steps that no state
-                    # can serve); the closed loops violate bounds in the same steps.
-                    if mode == "penalty":
-                        break
-                    if penalty_solver is None:
-                        penalty_solver = SOLVERS.get(prob.solver.method).from_options(
-                            {**prob.solver.options, "constraints": "penalty"}, prob.solver.source)
-                    slv, mode = penalty_solver, "penalty"
-                else:
-                    slv = solver
-                if at_target:
-                    dres, vf = slv.solve_with_value(p_sf)
-                else:
-                    dres = slv.solve(p_sf)
-                if "fuel_l" in dres.summary and dres.trajectory:
-                    break
-            usable = "fuel_l" in dres.summary and bool(dres.trajectory)
-            dp_runs.append({"soc_f_target": sf, "status": dres.status, "constraints": mode,
-                            "fuel_l": dres.summary.get("fuel_l"), "soc_final": dres.summary.get("soc_final"),
-                            "n_engine_on": dres.summary.get("n_engine_on"),
-                            "n_gear_shifts": dres.summary.get("n_gear_shifts"),
-                            "n_violated_bounds": len(dres.metadata.get("violated_bounds", [])),
-                            "wall_s": time.perf_counter() - t0, "message": dres.message})
-            if usable:
-                dp_pts.append((float(dres.summary["soc_final"]), float(dres.summary["fuel_l"])))
-                if at_target and vf is not None:
-                    lam = dp_lambda_along_path(dres, vf, model)
-                    for at in ("path", "state"):
-                        c = EcmsDpLambda(params=model.params, options={"lambda_kg": lam.tolist(),
-                                                                       "lambda_at": at}, model=model)
-                        c.attach_value_function(vf, dres)
-                        lam_ctrls.append((at, c))
-        # the calibrated presets last: a preset written while this study runs is still picked up
-        rows += [closed_loop_row(*v) for v in _variants(cyc, presets=True)[len(rows):]]
-        for r in rows:
-            opt, extrap = interpolate_optimum(dp_pts, r["soc_final"])
-            r["dp_fuel_at_soc_l"] = opt
-            r["dp_extrapolated"] = extrap
-            r["excess_pct"] = 100.0 * (r["fuel_l"] / opt - 1.0) if opt and math.isfinite(opt) else float("nan")
-        base_ng = rows[0]["n_gear_shifts"]
-        for r in rows:
-            r["n_g_change_pct"] = 100.0 * (r["n_gear_shifts"] / base_ng - 1.0) if base_ng else float("nan")
-        bwd_rows = _bwd_plant_check(cyc, soc_r)
-        lam_rows = []
-        for at, lam_ctrl in lam_ctrls:
-            lres = simulate(lam_ctrl, plant, start, method="ecms-dp-lambda", soc_target=soc_r,
-                            desc=f"{cyc} ecms-dp-lambda ({at})")
-            s = lres.summary
-            opt, extrap = interpolate_optimum(dp_pts, s["soc_final"])
-            lam_rows.append({"strategy": f"ecms-dp-lambda-{at}",
-                             "label": f"ECMS, lambda = dV/dSoC of DP ({'along DP path' if at == 'path' else 'at true SoC'})",
-                             "status": lres.status, "fuel_l": s["fuel_l"], "soc_final": s["soc_final"],
-                             "n_engine_on": s["n_engine_on"], "n_gear_shifts": s["n_gear_shifts"],
-                             "n_violating_steps": s["n_violating_steps"], "dp_fuel_at_soc_l": opt,
-                             "n_saturated_steps": s["n_saturated_steps"],
-                             "n_plant_saturated_steps": s.get("n_plant_saturated_steps", 0),
-                             "dp_extrapolated": extrap,
-                             "excess_pct": 100.0 * (s["fuel_l"] / opt - 1.0) if math.isfinite(opt) else float("nan")})
-        dp30 = next((d for d in dp_runs if abs(d["soc_f_target"] - prob.soc_final) < 1e-9), None)
-        report["cycles"][cyc] = {"strategies": rows, "dp_sweep": dp_runs, "ecms_dp_lambda": lam_rows,
-                                 "bwd_plant": bwd_rows,
-                                 "dp_at_target": dp30, "n_steps": inputs.n_steps,
-                                 "n_saturated_steps": inputs.n_saturated}
+        report["cycles"][cyc] = _cycle_report(cyc, preset, PROBLEM_SETS, full=True)
+    for cyc in CYCLES or sorted(BUILTIN_CYCLES):
+        report["identified"]["cycles"][cyc] = _cycle_report(cyc, preset, {**PROBLEM_SETS, **ident}, full=False)
     report["wall_s"] = time.perf_counter() - t_start
     _plot_soc(report, out / "table3_soc.png")
-    for c in report["cycles"].values():
-        for r in c["strategies"]:
-            r.pop("soc_t", None)
-            r.pop("time_s", None)
+    for part in (report["cycles"], report["identified"]["cycles"]):
+        for c in part.values():
+            for r in c["strategies"]:
+                r.pop("soc_t", None)
+                r.pop("time_s", None)
     atomic_write_text(out / "table3.json", json.dumps(_clean(report), indent=2) + "\n")
     atomic_write_text(out / "table3.csv", _csv(report))
     atomic_write_text(out / "table3.md", _markdown(report))
     print((out / "table3.md").read_text())
     return 0
+
+
+def _cycle_report(cyc: str, preset: str, sets: dict, full: bool) -> dict:
+    """Table 3 on one cycle: the closed-loop rows with eq. 41, the DP sweep over SoC_f and each
+    row's excess over the DP optimum at its own SoC(t_f).  ``sets`` are the problem's ``--set``
+    keys (the identified constants among them); ``full`` adds the calibrated presets, the BWD
+    plant check and ECMS with the DP's lambda."""
+    from ..controllers.ecms import EcmsDpLambda, dp_lambda_along_path
+    from ..errors import project_root
+    from ..plants.backward import BackwardPlant
+    from ..problem import load_problem, make_solver
+    from ..progress import note
+    from ..registry import CONTROLLERS, SOLVERS
+    from ..closed_loop import simulate, soc_corrected_fuel
+
+    tag = "" if full else " (identified)"
+    prob_path = project_root() / "problems" / f"{cyc}_ext_bwd.yaml"
+    prob = load_problem(prob_path, {"solver": preset, **sets})
+    model, inputs = prob.model, prob.inputs
+    plant, start = BackwardPlant(model, inputs), model.encoder.state_of(prob.x0())
+    soc_r = prob.soc_initial
+
+    def closed_loop_row(key, name, label, opts):
+        cls = CONTROLLERS.get(name)
+        shared = model if cls.model_kind == model.name else None
+
+        def make(sr, cls=cls, shared=shared, opts=opts):
+            return cls(params=model.params, options={**opts, "soc_reference": sr}, model=shared)
+
+        res = simulate(make(soc_r), plant, start, method=name, soc_target=soc_r, desc=f"{cyc} {key}{tag}")
+        corr = soc_corrected_fuel(make, plant, start, soc_r, res)
+        s = res.summary
+        return {"strategy": key, "label": label, "status": res.status, "fuel_l": s["fuel_l"],
+                "soc_final": s["soc_final"], "n_engine_on": s["n_engine_on"],
+                "n_gear_shifts": s["n_gear_shifts"], "n_violating_steps": s["n_violating_steps"],
+                "n_saturated_steps": s["n_saturated_steps"],
+                "n_plant_saturated_steps": s.get("n_plant_saturated_steps", 0),
+                "speed_deficit_kmh": s["speed_deficit_kmh"],
+                "fuel_corr_l": corr["fuel_corr_l"], "delta_v_f_l": corr["fuel_corr_delta_v_f_l"],
+                "step_ms_median": res.metadata["step_time_ms_median"],
+                "soc_t": res.trajectory["soc"].tolist(), "time_s": res.trajectory["time_s"].tolist()}
+
+    rows = [closed_loop_row(*v) for v in _variants(cyc, presets=False)]
+    targets = sweep_targets([r["soc_final"] for r in rows], prob.soc_final)
+    solver = make_solver(prob)
+    penalty_solver = None
+    dp_pts, dp_runs, lam_ctrls = [], [], []
+    for sf in targets:
+        note(f"table3: {cyc}{tag} DP ({preset}) SoC_f = {sf:.2f}")
+        t0 = time.perf_counter()
+        p_sf = prob.with_soc_final(sf)
+        at_target = abs(sf - prob.soc_final) < 1e-9
+        dres, vf, mode = None, None, prob.solver.options.get("constraints", "exclude")
+        for attempt in ("preset", "penalty"):
+            if attempt == "penalty":
+                # eq. 39 as in the paper: violated bounds cost K_g instead of being excluded.
+                # Used only when no sequence keeps every bound (EXT-BWD steps that no state
+                # can serve); the closed loops violate bounds in the same steps.
+                if mode == "penalty":
+                    break
+                if penalty_solver is None:
+                    penalty_solver = SOLVERS.get(prob.solver.method).from_options(
+                        {**prob.solver.options, "constraints": "penalty"}, prob.solver.source)
+                slv, mode = penalty_solver, "penalty"
+            else:
+                slv = solver
+            if at_target and full:
+                dres, vf = slv.solve_with_value(p_sf)
+            else:
+                dres = slv.solve(p_sf)
+            if "fuel_l" in dres.summary and dres.trajectory:
+                break
+        usable = "fuel_l" in dres.summary and bool(dres.trajectory)
+        dp_runs.append({"soc_f_target": sf, "status": dres.status, "constraints": mode,
+                        "fuel_l": dres.summary.get("fuel_l"), "soc_final": dres.summary.get("soc_final"),
+                        "n_engine_on": dres.summary.get("n_engine_on"),
+                        "n_gear_shifts": dres.summary.get("n_gear_shifts"),
+                        "n_violated_bounds": len(dres.metadata.get("violated_bounds", [])),
+                        "wall_s": time.perf_counter() - t0, "message": dres.message})
+        if usable:
+            dp_pts.append((float(dres.summary["soc_final"]), float(dres.summary["fuel_l"])))
+            if at_target and vf is not None:
+                lam = dp_lambda_along_path(dres, vf, model)
+                for at in ("path", "state"):
+                    c = EcmsDpLambda(params=model.params, options={"lambda_kg": lam.tolist(),
+                                                                   "lambda_at": at}, model=model)
+                    c.attach_value_function(vf, dres)
+                    lam_ctrls.append((at, c))
+    if full:
+        # the calibrated presets last: a preset written while this study runs is still picked up
+        rows += [closed_loop_row(*v) for v in _variants(cyc, presets=True)[len(rows):]]
+    for r in rows:
+        opt, extrap = interpolate_optimum(dp_pts, r["soc_final"])
+        r["dp_fuel_at_soc_l"] = opt
+        r["dp_extrapolated"] = extrap
+        r["excess_pct"] = 100.0 * (r["fuel_l"] / opt - 1.0) if opt and math.isfinite(opt) else float("nan")
+    base_ng = rows[0]["n_gear_shifts"]
+    for r in rows:
+        r["n_g_change_pct"] = 100.0 * (r["n_gear_shifts"] / base_ng - 1.0) if base_ng else float("nan")
+    bwd_rows = _bwd_plant_check(cyc, soc_r) if full else []
+    lam_rows = []
+    for at, lam_ctrl in lam_ctrls:
+        lres = simulate(lam_ctrl, plant, start, method="ecms-dp-lambda", soc_target=soc_r,
+                        desc=f"{cyc} ecms-dp-lambda ({at})")
+        s = lres.summary
+        opt, extrap = interpolate_optimum(dp_pts, s["soc_final"])
+        lam_rows.append({"strategy": f"ecms-dp-lambda-{at}",
+                         "label": f"ECMS, lambda = dV/dSoC of DP ({'along DP path' if at == 'path' else 'at true SoC'})",
+                         "status": lres.status, "fuel_l": s["fuel_l"], "soc_final": s["soc_final"],
+                         "n_engine_on": s["n_engine_on"], "n_gear_shifts": s["n_gear_shifts"],
+                         "n_violating_steps": s["n_violating_steps"], "dp_fuel_at_soc_l": opt,
+                         "n_saturated_steps": s["n_saturated_steps"],
+                         "n_plant_saturated_steps": s.get("n_plant_saturated_steps", 0),
+                         "dp_extrapolated": extrap,
+                         "excess_pct": 100.0 * (s["fuel_l"] / opt - 1.0) if math.isfinite(opt) else float("nan")})
+    dp30 = next((d for d in dp_runs if abs(d["soc_f_target"] - prob.soc_final) < 1e-9), None)
+    return {"strategies": rows, "dp_sweep": dp_runs, "ecms_dp_lambda": lam_rows, "bwd_plant": bwd_rows,
+            "dp_at_target": dp30, "n_steps": inputs.n_steps, "n_saturated_steps": inputs.n_saturated}
 
 
 def _variants(cycle: str, presets: bool = True):
@@ -312,13 +334,15 @@ def _clean(obj):
 
 def _csv(report) -> str:
     hdr = ("cycle,strategy,status,fuel_l,dp_fuel_at_soc_l,excess_pct,soc_final,n_engine_on,n_gear_shifts,"
-           "n_g_change_pct,n_violating_steps,fuel_corr_l")
+           "n_g_change_pct,n_violating_steps,fuel_corr_l,ext_bwd_constants")
     lines = [hdr]
-    for cyc, c in report["cycles"].items():
-        for r in c["strategies"] + list(c["ecms_dp_lambda"]):
-            lines.append(",".join(str(_clean(r.get(k, ""))) for k in (
-                "status", "fuel_l", "dp_fuel_at_soc_l", "excess_pct", "soc_final", "n_engine_on",
-                "n_gear_shifts", "n_g_change_pct", "n_violating_steps", "fuel_corr_l")).join([f"{cyc},{r['strategy']},", ""]))
+    parts = [(report["cycles"], "estimated"), (report.get("identified", {}).get("cycles", {}), "identified")]
+    for cycles, constants in parts:
+        for cyc, c in cycles.items():
+            for r in c["strategies"] + list(c["ecms_dp_lambda"]):
+                lines.append(",".join([cyc, r["strategy"]] + [str(_clean(r.get(k, ""))) for k in (
+                    "status", "fuel_l", "dp_fuel_at_soc_l", "excess_pct", "soc_final", "n_engine_on",
+                    "n_gear_shifts", "n_g_change_pct", "n_violating_steps", "fuel_corr_l")] + [constants]))
     return "\n".join(lines) + "\n"
 
 
@@ -365,6 +389,7 @@ def _markdown(report) -> str:
             f"SoC_f {d['soc_f_target']:.2f}: {d['status']} ({d['constraints']}) {_f(d['fuel_l'])} L, "
             f"SoC(t_f) {_f(d['soc_final'], '{:.4f}')}, N_e {d['n_engine_on']}, N_g {d['n_gear_shifts']}"
             for d in c["dp_sweep"]), ""]
+    L += _identified_section(report)
     L += ["## Paper, Table 3 (EXT-BWD plant)", "",
           "| cycle | strategy | V_f [L] (excess) | SoC(t_f) [%] | N_e | N_g (change) |", "|---|---|---|---|---|---|"]
     for cyc, rows in PAPER_TABLE3.items():
@@ -373,6 +398,46 @@ def _markdown(report) -> str:
     L += ["", "Only HDUDDS is common to both tables (the paper's DUB, WHVC and JE05 are not built in; our "
           "Manhattan and Orange County are not in the paper).", "", "## Discussion", ""] + _discussion(report) + [""]
     return "\n".join(L)
+
+
+def _identified_section(report) -> list[str]:
+    """The paper's controllers and the A-ECMS rows again, plant and DP on EXT-BWD with the
+    constants ``phev-ocp identify`` extracts from FWD, beside the estimated constants' rows."""
+    ident = report.get("identified")
+    if not ident or not ident["cycles"]:
+        return []
+    src = "the quick identification" if ident.get("quick") else f"{ident.get('n_experiments', '?')} FWD experiments"
+    L = ["## On the identified EXT-BWD", "",
+         "The same rows (without the calibrated presets, which were fitted on the estimated constants, and "
+         "without ECMS with the DP's lambda) with plant, controllers and DP on EXT-BWD with the transient "
+         f"constants `phev-ocp identify` extracts from the forward model ({src}; Appendix C):", "",
+         "| parameter | estimated default | identified |", "|---|---|---|"]
+    L += [f"| transient.{k} | {ident['defaults'][k]:.3f} | {v:.3f} |" for k, v in ident["values"].items()]
+    L += ["", "| cycle | strategy | status | V_f [L] (excess vs DP) | V_f,corr [L] | SoC(t_f) [%] | N_e | N_g (change) | "
+          "viol. | estimated constants: V_f [L] (excess) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for cyc, c in ident["cycles"].items():
+        est = {r["strategy"]: r for r in report["cycles"].get(cyc, {}).get("strategies", [])}
+        for r in c["strategies"]:
+            e = est.get(r["strategy"])
+            e_txt = f"{_f(e['fuel_l'])} ({_f(e.get('excess_pct'), '{:+.1f}')}%)" if e else "n/a"
+            L.append(f"| {cyc} | {r['label']} | {r['status']} | {_f(r['fuel_l'])} ({_f(r.get('excess_pct'), '{:+.1f}')}%) | "
+                     f"{_f(r.get('fuel_corr_l'))} | {_f(100 * r['soc_final'], '{:.2f}')} | {r['n_engine_on']} | "
+                     f"{r['n_gear_shifts']} ({_f(r.get('n_g_change_pct'), '{:+.1f}')}%) | {r['n_violating_steps']} | {e_txt} |")
+    L += [""]
+    for cyc, c in ident["cycles"].items():
+        d, e = c.get("dp_at_target"), report["cycles"].get(cyc, {}).get("dp_at_target")
+        if d and e and d.get("fuel_l") and e.get("fuel_l"):
+            L.append(f"* {cyc}: DP at SoC_f = 0.30 {_f(d['fuel_l'])} L (estimated constants {_f(e['fuel_l'])} L, "
+                     f"{100 * (d['fuel_l'] / e['fuel_l'] - 1):+.1f} %), N_e {d['n_engine_on']} ({e['n_engine_on']}), "
+                     f"N_g {d['n_gear_shifts']} ({e['n_gear_shifts']}).")
+    rows = [r for c in ident["cycles"].values() for r in c["strategies"]]
+    by = {k: [r["excess_pct"] for r in rows if r["strategy"] == k] for k, _ in STRATEGIES}
+    L.append(f"* Excess over DP: RB+ECMS {_rng(by['rb-ecms'])} %, w/GSD {_rng(by['rb-ecms-gsd'])} %, RB+ECMS-EXT "
+             f"{_rng(by['rb-ecms-ext'])} %, RB+ECMS-EXT with A-ECMS "
+             f"{_rng([r['excess_pct'] for r in rows if r['strategy'] == 'rb-ecms-ext-pi'])} %; "
+             f"{sum(r['status'] == 'ok' for r in rows)} of {len(rows)} runs 'ok', "
+             f"{sum(r['n_violating_steps'] for r in rows)} steps outside a plant bound.")
+    return L + [""]
 
 
 def _rng(vals, fmt="{:+.1f}"):
