@@ -5,7 +5,8 @@
 #   tests/mutation/run_mutmut.sh [WORKDIR] [MUTANT_GLOB ...]
 #
 # WORKDIR (default: a new /tmp/phev_ocp_mutation.XXXXXX) holds a snapshot of the tree and mutmut's
-# state: a second run in the same folder resumes on the same snapshot and only runs unchecked mutants.  MUTANT_GLOBs select mutants, e.g.
+# state: a second run in the same folder resumes on the same snapshot and only runs the mutants of
+# the selection not checked yet (mutmut itself re-runs every mutant it is named).  MUTANT_GLOBs select mutants, e.g.
 # 'phev_ocp.results.*'; by default the modules of docs/testing.md.  Environment:
 # MUTMUT_WALL (default 40m) caps the wall time, MUTMUT_CHILDREN (default 1) the parallel mutants,
 # MUTMUT_SAMPLE (a fraction, e.g. 0.1) runs a stratified random sample of the default selection
@@ -18,8 +19,10 @@ repo=$(cd "$(dirname "$0")/../.." && pwd)
 work=${1:-$(mktemp -d /tmp/phev_ocp_mutation.XXXXXX)}
 shift || true
 mkdir -p "$work"
+resume=0
 if [ -d "$work/mutants" ]; then
     echo "resuming the run in $work (its snapshot of the tree is kept; a new folder takes a new one)"
+    resume=1
 else
     for d in phev_ocp tests problems cycles solvers; do
         cp -r "$repo/$d" "$work/$d"
@@ -53,6 +56,19 @@ if [ -n "${MUTMUT_SAMPLE:-}" ]; then
         > "$work/sample.txt" || exit 2
     echo "sample: $(wc -l < "$work/sample.txt") mutants ($work/sample.txt)"
     mapfile -t names < "$work/sample.txt"
+    set -- "${names[@]}"
+fi
+if [ "$resume" = 1 ]; then
+    # only what is not checked yet: mutmut re-runs every mutant it is given, checked or not
+    selection=("$@")
+    [ -n "${MUTMUT_SAMPLE:-}" ] && selection=('*')
+    "$mutmut" results --all true 2>/dev/null \
+        | python "$repo/tests/mutation/sample.py" --fraction "${MUTMUT_SAMPLE:-1}" --seed "${MUTMUT_SEED:-21}" \
+            --pending --globs "${selection[@]}" > "$work/pending.txt" || exit 2
+    [ -n "${MUTMUT_SAMPLE:-}" ] && grep -Fxf "$work/sample.txt" "$work/pending.txt" > "$work/pending.tmp" && mv "$work/pending.tmp" "$work/pending.txt"
+    echo "not checked yet: $(grep -c . "$work/pending.txt") mutants"
+    mapfile -t names < "$work/pending.txt"
+    [ ${#names[@]} -eq 0 ] && names=('phev_ocp.no_such_module.*')
     set -- "${names[@]}"
 fi
 run "$@"

@@ -8,6 +8,10 @@ version, tree and seed give the same sample, so the score of a sample can be che
 and a smaller fraction's sample is part of a larger one's.
 
     mutmut results --all true | python tests/mutation/sample.py --fraction 0.1 --seed 21
+
+``--pending`` keeps only the mutants whose status is ``not checked``, and ``--globs`` replaces the
+default selection: ``run_mutmut.sh`` resumes a run with them, because ``mutmut run`` re-runs every
+mutant it is given by name or glob, checked or not.
 """
 from __future__ import annotations
 
@@ -28,11 +32,11 @@ DEFAULT = ("phev_ocp.models.*", "phev_ocp.results.*", "phev_ocp.closed_loop.x_so
 EXCLUDE = ("phev_ocp.models.forward.*",)
 
 
-def sample(names, fraction: float, seed: int) -> list[str]:
+def sample(names, fraction: float, seed: int, globs=DEFAULT) -> list[str]:
     """The sample of ``names`` (mutant names), stratified by the mutated function."""
     by_function = defaultdict(list)
     for name in names:
-        if any(fnmatch.fnmatchcase(name, g) for g in DEFAULT) and not any(
+        if any(fnmatch.fnmatchcase(name, g) for g in globs) and not any(
                 fnmatch.fnmatchcase(name, g) for g in EXCLUDE):
             by_function[name.rsplit("__mutmut_", 1)[0]].append(name)
     rng = random.Random(seed)
@@ -51,12 +55,21 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--fraction", type=float, default=0.1)
     ap.add_argument("--seed", type=int, default=21)
+    ap.add_argument("--pending", action="store_true", help="only the mutants not checked yet")
+    ap.add_argument("--globs", nargs="+", default=list(DEFAULT), help="the selection (default: run_mutmut.sh's)")
     args = ap.parse_args(argv)
     if not 0.0 < args.fraction <= 1.0:
         print(f"sample.py: --fraction {args.fraction} is outside (0, 1]", file=sys.stderr)
         return 2
-    names = [ln.split(":", 1)[0].strip() for ln in sys.stdin if "__mutmut_" in ln]
-    print("\n".join(sample(names, args.fraction, args.seed)))
+    status = {}
+    for ln in sys.stdin:
+        if "__mutmut_" in ln:
+            name, _, st = ln.partition(": ")
+            status[name.strip()] = st.strip()
+    picked = sample(list(status), args.fraction, args.seed, tuple(args.globs))
+    if args.pending:
+        picked = [n for n in picked if status[n] == "not checked"]
+    print("\n".join(picked))
     return 0
 
 
