@@ -460,3 +460,126 @@ def test_dp_reports_the_recursion_threads(tiny_csv):
         assert res.status == "ok", res.message
         assert res.metadata["recursion_threads"] == want
         assert vf.metadata == {"model": "bwd", "cycle": p.inputs.cycle_name}
+
+
+def test_dp_threads_choose_the_recursion_kernel_and_its_thread_count(tiny_csv, monkeypatch):
+    """docs/dp.md: ``threads: 1`` runs the serial kernel; ``threads: 2`` the parallel one on 2
+    numba threads (at most NUMBA_NUM_THREADS), whatever numba was set to before; ``threads: 0``
+    every core, and one (the serial kernel) where the core count is unknown (``os.cpu_count()``
+    is None)."""
+    import os
+
+    import numba
+    from phev_ocp.methods.dp import solver as dp_solver
+    from phev_ocp.methods.dp.kernels import kernels
+
+    real, calls = kernels(), []
+
+    def spy(key):
+        def run(*args):
+            calls.append((key, numba.get_num_threads()))
+            return real[key](*args)
+        return run
+
+    spied = {**real, "backward_step": spy("backward_step"), "backward_step_serial": spy("backward_step_serial")}
+    monkeypatch.setattr(dp_solver, "kernels", lambda: spied)
+    n_before = numba.get_num_threads()
+    try:
+        cases = [(1, "backward_step_serial", None), (2, "backward_step", min(2, numba.config.NUMBA_NUM_THREADS))]
+        for threads, key, n_numba in cases:
+            numba.set_num_threads(1)
+            calls.clear()
+            p = tiny_problem(tiny_csv, "bwd", 5, threads=threads)
+            res = DPSolver.from_options(p.solver.options).solve(p)
+            assert res.status == "ok", res.message
+            assert [c[0] for c in calls] == [key] * p.inputs.n_steps, threads  # one call per step
+            if n_numba is not None:
+                assert {c[1] for c in calls} == {n_numba}, threads
+        monkeypatch.setattr(os, "cpu_count", lambda: None)
+        calls.clear()
+        p = tiny_problem(tiny_csv, "bwd", 5, threads=0)
+        res = DPSolver.from_options(p.solver.options).solve(p)
+        assert res.status == "ok", res.message
+        assert res.metadata["recursion_threads"] == 1
+        assert [c[0] for c in calls] == ["backward_step_serial"] * p.inputs.n_steps
+    finally:
+        numba.set_num_threads(n_before)
+
+
+def test_dp_reports_the_steps_where_no_control_keeps_the_bounds(tiny_csv, tmp_path):
+    """A step where no control of the DP's set keeps every bound of eq. 39 in any state is solved
+    with the K_g penalty and reported by number (``relaxed_steps``, the message, status
+    infeasible).  Here EXT-BWD from the engine off in gear 1 at 50 km/h asked for 90 km/h one
+    second later: checked by hand below through ``model.step``, every control of the DP's set
+    (engine off in every gear, on at 0, 1/2 and full torque) violates a bound at step 0."""
+    csv_path = tmp_path / "surge.csv"
+    csv_path.write_text("time_s,speed_kmh\n0,50\n1,90\n2,90\n")
+    p = build_problem({"cycle": str(csv_path), "model": "ext-bwd", "soc_initial": 0.3, "soc_final": 0.3,
+                       "gear_initial": 1, "engine_on_initial": 0,
+                       "solver": {"method": "dp", "soc_min": 0.25, "soc_max": 0.35, "soc_levels": 21,
+                                  "torque_levels": 3, "k_f": 0.0}}, "surge", None)
+    m, g = p.model, p.model.n_gears
+    x0 = np.tile(p.x0()[:, None], (1, g))
+    v0 = np.tile(p.inputs.v[:, :1], (1, g))
+    r0 = m.evaluate(x0, np.stack([m.u_vector(0, 1, q) for q in range(1, g + 1)], 1), v0)
+    tmax = r0["margins"][MARGIN_NAMES.index("engine_torque_max_nm")].ravel()
+    U = [m.u_vector(0, 0, q) for q in range(1, g + 1)]
+    U += [m.u_vector(t, 1, q) for q in range(1, g + 1) if tmax[q - 1] > 0 for t in np.linspace(0, 1, 3) * tmax[q - 1]]
+    U = np.array(U).T
+    r = m.evaluate(np.tile(p.x0()[:, None], (1, U.shape[1])), U, np.tile(p.inputs.v[:, :1], (1, U.shape[1])))
+    assert (r["margins"].min(axis=0) < -1e-6).all()  # every control breaks a bound, clearly
+    res = DPSolver.from_options(p.solver.options).solve(p)
+    relaxed = res.metadata["relaxed_steps"]
+    assert relaxed[:1] == [0]
+    assert res.status == "infeasible"
+    assert res.message.startswith(f"dp: at steps {relaxed} no control keeps every bound of eq. 39 in any state")
+    # and where every step has a feasible control, none is listed
+    q = tiny_problem(tiny_csv, "bwd", 5)
+    assert DPSolver.from_options(q.solver.options).solve(q).metadata["relaxed_steps"] == []
+
+
+def test_value_function_slope_next_to_an_infinite_node_is_nan():
+    """``dV_dsoc`` between the last finite node and an infinite one: the infinite node has no
+    two finite neighbours, its slope is NaN, and so is the interpolated slope between the nodes
+    (NaN, not an infinite slope from a difference with +inf)."""
+    g = np.linspace(0.2, 0.4, 5)
+    V = np.array([[[1.0, 0.8, np.inf, np.inf, np.inf]]])
+    B = np.array([[[0.2, 0.28, 1.0, 0.72]]])
+    vf = ValueFunction(soc_grid=g, V=V, bounds=B, extended=False, n_gears=12)
+    # nodes 0.20 and 0.25: one-sided, (0.8 - 1.0) / 0.05 = -4
+    assert vf.dV_dsoc(0, 0.20) == pytest.approx(-4.0, rel=1e-12)
+    assert vf.dV_dsoc(0, 0.22) == pytest.approx(-4.0, rel=1e-12)
+    assert vf.dV_dsoc(0, 0.25) == pytest.approx(-4.0, rel=1e-12)
+    for soc in (0.26, 0.27, 0.30, 0.35, 0.40):
+        assert np.isnan(vf.dV_dsoc(0, soc)), soc
+
+
+def test_dp_progress_names_the_backward_recursion(tiny_csv, capsys):
+    """The backward recursion's progress bar on stderr says what runs: ``dp <model> backward``."""
+    p = tiny_problem(tiny_csv, "bwd", 5)
+    set_quiet(False)
+    try:
+        res = DPSolver.from_options(p.solver.options).solve(p)
+    finally:
+        set_quiet(True)
+    assert res.status == "ok", res.message
+    assert "dp bwd backward" in capsys.readouterr().err
+
+
+def test_value_function_defaults_to_the_engine_off_in_gear_1():
+    """``value`` and ``dV_dsoc`` without a previous mode read EXT-BWD's mode (engine off, gear 1),
+    not (engine on, gear 1) nor (engine off, gear 2): three rows with their own known numbers."""
+    g = np.linspace(0.2, 0.4, 5)
+    V = np.full((1, 24, 5), np.inf)
+    B = np.tile(np.array([0.2, 0.4, np.inf, np.inf]), (1, 24, 1))
+    rows = {(0, 1): [1.0, 0.8, 0.6, 0.4, 0.2], (1, 1): [5.0, 4.0, 3.0, 2.0, 1.0], (0, 2): [9.0, 9.5, 10.0, 10.5, 11.0]}
+    for (en, gear), row in rows.items():
+        d = en * 12 + gear - 1
+        V[0, d], B[0, d, 2:] = row, [row[0], row[-1]]
+    vf = ValueFunction(soc_grid=g, V=V, bounds=B, extended=True, n_gears=12)
+    # 0.325 halfway between the nodes 0.30 and 0.35 of each row; slopes (row[i+1] - row[i-1]) / 0.1
+    assert vf.value(0, 0.325) == pytest.approx(0.5, abs=1e-12)
+    assert vf.value(0, 0.325, 1, 1) == pytest.approx(2.5, abs=1e-12)
+    assert vf.value(0, 0.325, 0, 2) == pytest.approx(10.25, abs=1e-12)
+    assert vf.dV_dsoc(0, 0.30) == pytest.approx(-4.0, rel=1e-12)
+    assert vf.dV_dsoc(0, 0.30, 1, 1) == pytest.approx(-20.0, rel=1e-12)

@@ -7,7 +7,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from phev_ocp.models.encoding import Encoder
+from phev_ocp.models.encoding import Encoder, State
 from phev_ocp.models.signature import make_signature
 
 EXT = Encoder(n_gears=3, extended=True)
@@ -70,3 +70,88 @@ def test_signature_positions_are_the_encoder_rows(extended):
     assert sig.index("p", "aux_power_w") == 0
     with pytest.raises(ValueError):
         sig.index("u", "soc")
+
+
+def test_u_symbolic_brake_defaults_to_zero():
+    # docs/models.md: brake_w_nm is 0 unless a caller sets it, symbolic columns as numeric ones
+    tau, en = ca.SX.sym("tau"), ca.SX.sym("en")
+    gw = ca.SX.sym("gw", 3)
+    got = _numeric([tau, en, gw], EXT.u_symbolic(tau, en, gw), [150.0, 1.0, [0.0, 0.0, 1.0]])
+    np.testing.assert_array_equal(got, [150.0, 1.0, 0.0, 0.0, 1.0, 0.0])
+    np.testing.assert_array_equal(got, EXT.u(150.0, 1, 3))
+
+
+def test_mode_numbers_are_integers_also_of_float_columns():
+    # mode = engine_on * n_gears + gear - 1 on three gears; the inputs as a trajectory gives them
+    # (engine status a float column; every column a float once read back from trajectory.csv)
+    for en, g in (([0.0, 1.0, 1.0], [3, 2, 1]), ([0.0, 1.0, 1.0], [3.0, 2.0, 1.0])):
+        modes = EXT.mode(np.array(en), np.array(g))
+        assert modes.dtype.kind == "i"
+        np.testing.assert_array_equal(modes, [2, 4, 3])
+        # mode numbers index per-mode arrays (the DP's discrete states)
+        np.testing.assert_array_equal(np.arange(10, 16)[modes], [12, 14, 13])
+    assert EXT.mode(1.0, 3.0) == 5 and np.asarray(EXT.mode(1.0, 3.0)).dtype.kind == "i"
+
+
+def test_mode_parts_known_answers_also_of_float_mode_numbers():
+    # mode d = engine_on * n_gears + gear - 1 on three gears: engine_on = d // 3, gear = d % 3 + 1
+    for modes in (np.arange(6), np.arange(6.0)):
+        en, g = EXT.mode_parts(modes)
+        assert en.dtype.kind == "i" and g.dtype.kind == "i"
+        np.testing.assert_array_equal(en, [0, 0, 0, 1, 1, 1])
+        np.testing.assert_array_equal(g, [1, 2, 3, 1, 2, 3])
+
+
+def test_x_defaults_are_engine_off_in_gear_1():
+    # the previous mode of a State() by default: engine off, gear 1
+    np.testing.assert_array_equal(EXT.x(0.3), [0.3, 0.0, 1.0, 0.0, 0.0])
+    np.testing.assert_array_equal(EXT.x_of(State(0.3)), [0.3, 0.0, 1.0, 0.0, 0.0])
+    np.testing.assert_array_equal(BWD.x(0.3), [0.3])
+
+
+def test_x_columns_broadcast_a_scalar_soc_against_arrays():
+    # one column per point whichever argument is the array
+    np.testing.assert_array_equal(EXT.x(0.3, [0, 1], 2), [[0.3, 0.3], [0.0, 1.0], [0.0, 0.0], [1.0, 1.0], [0.0, 0.0]])
+    np.testing.assert_array_equal(EXT.x(0.3, 1, [1, 3]), [[0.3, 0.3], [1.0, 1.0], [1.0, 0.0], [0.0, 0.0], [0.0, 1.0]])
+    np.testing.assert_array_equal(EXT.u(150.0, [0, 1], 2), [[150.0, 150.0], [0.0, 1.0], [0.0, 0.0], [1.0, 1.0],
+                                                            [0.0, 0.0], [0.0, 0.0]])
+
+
+def test_gears_out_of_range_are_refused_by_range():
+    for g in (0, 4):
+        with pytest.raises(ValueError, match=r"gear numbers must be 1\.\.3, got "):
+            EXT.u(100.0, 1, g)
+        with pytest.raises(ValueError, match=rf"gear numbers must be 1\.\.3, got {g}\.\.{g}"):
+            EXT.x(0.3, 0, g)
+    with pytest.raises(ValueError, match=r"got 0\.\.4"):
+        EXT.u(100.0, 1, [0, 2, 4])
+
+
+def test_decode_one_column_gives_scalars_and_the_weights():
+    d = EXT.decode_u(EXT.u(150.0, 1, 2, 40.0))
+    assert (d["tau_eR_nm"], d["engine_on"], d["gear"], d["brake_w_nm"]) == (150.0, 1.0, 2, 40.0)
+    np.testing.assert_array_equal(d["gear_weights"], [0.0, 1.0, 0.0])
+    d = EXT.decode_u(EXT.u([150.0, 0.0], [1, 0], [2, 3], [40.0, 0.0]))
+    np.testing.assert_array_equal(d["gear_weights"], [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    np.testing.assert_array_equal(d["brake_w_nm"], [40.0, 0.0])
+    np.testing.assert_array_equal(d["tau_eR_nm"], [150.0, 0.0])
+    d = EXT.decode_x(EXT.x(0.31, 1, 3))
+    assert (d["soc"], d["engine_on_prev"], d["gear_prev"]) == (0.31, 1, 3)
+    d = EXT.decode_x(EXT.x([0.31, 0.42], [1, 0], [3, 1]))
+    np.testing.assert_array_equal(d["soc"], [0.31, 0.42])
+    np.testing.assert_array_equal(d["engine_on_prev"], [1, 0])
+    np.testing.assert_array_equal(d["gear_prev"], [3, 1])
+    assert d["engine_on_prev"].dtype.kind == "i" and d["gear_prev"].dtype.kind == "i"
+    assert EXT.state_of(EXT.x(0.31, 1, 3)) == State(0.31, 1, 3)
+
+
+def test_bwd_decodes_an_unknown_previous_mode():
+    # BWD's x is the SoC alone: engine_on_prev = 0 and gear_prev = 0 (unknown), a State in gear 1
+    d = BWD.decode_x(BWD.x([0.31, 0.42]))
+    np.testing.assert_array_equal(d["soc"], [0.31, 0.42])
+    for key in ("engine_on_prev", "gear_prev"):
+        assert d[key].dtype.kind == "i"
+        np.testing.assert_array_equal(d[key], [0, 0])
+    d = BWD.decode_x(BWD.x(0.31))
+    assert (d["soc"], d["engine_on_prev"], d["gear_prev"]) == (0.31, 0, 0)
+    assert BWD.state_of(BWD.x(0.31)) == State(0.31, 0, 1)

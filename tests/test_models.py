@@ -77,6 +77,38 @@ def test_eq2_eq3_speeds_and_input_torque(bwd, gear):
     assert rb["tau_is_nm"] == pytest.approx((-tau_w * eta + p0_over_w) / (IO * h), rel=1e-12)
 
 
+@pytest.mark.parametrize("n", [2, 3])
+def test_evaluate_on_columns_is_each_point(bwd, n):
+    """``evaluate`` on n columns (every input n columns, or one column shared by all): eq. 2's M/G
+    speed i_o h omega_w and eq. 3's engine-off input torque of each point."""
+    gears, omega_w = np.array([1, 6, 12])[:n], np.array([10.0, 20.0, 5.0])[:n]
+    tau_w = 1000.0
+    expected = [IO * H[g - 1] * w for g, w in zip(gears, omega_w)]
+    r = bwd.evaluate(np.full((1, n), 0.3), bwd.encoder.u(np.zeros(n), np.zeros(n), gears),
+                     np.vstack([np.full(n, tau_w), omega_w, omega_w]))
+    np.testing.assert_allclose(r["omega_mg_radps"].ravel(), expected, rtol=1e-12)
+    shared = bwd.evaluate([0.3], bwd.encoder.u(np.zeros(n), np.zeros(n), gears), [tau_w, 10.0, 10.0])
+    np.testing.assert_allclose(shared["omega_mg_radps"].ravel(), IO * H[gears - 1] * 10.0, rtol=1e-12)
+    assert r["tau_is_nm"].shape == (1, n) and np.all(r["tau_is_nm"] > tau_w / (IO * H[gears - 1]))
+    # only v, or only x, has n columns
+    only_v = bwd.evaluate([0.3], bwd.u_vector(0.0, 0, 3), np.vstack([np.full(n, tau_w), omega_w, omega_w]))
+    np.testing.assert_allclose(only_v["omega_mg_radps"].ravel(), IO * H[2] * omega_w, rtol=1e-12)
+    soc = np.array([0.3, 0.4, 0.5])[:n]
+    only_x = bwd.evaluate(soc[None, :], bwd.u_vector(0.0, 0, 3), [tau_w, 10.0, 10.0])
+    p_batt = only_x["p_batt_w"].ravel()
+    np.testing.assert_allclose(p_batt, p_batt[0], rtol=1e-12)  # the same drive at every SoC
+    np.testing.assert_allclose(only_x["x_next"].ravel(), [_eq6_soc_next(s, p_batt[0], bwd.dt_s) for s in soc], rtol=1e-12)
+
+
+def _eq6_soc_next(soc, p_batt, dt):
+    """Eq. 6 over one forward-Euler step, from the raw battery tables."""
+    b = P.battery
+    ocv = np.interp(soc, b.cell_ocv_v.x, b.cell_ocv_v.y) * b.cells_in_series_count
+    res = np.interp(soc, b.cell_resistance_ohm.x, b.cell_resistance_ohm.y) * b.cells_in_series_count \
+        + b.interconnect_resistance_ohm
+    return soc + dt * (math.sqrt(ocv ** 2 - 4 * res * p_batt) - ocv) / (2 * b.capacity_c * res)
+
+
 def test_eq6_soc_dynamics_known_answer(bwd):
     b = P.battery
     soc, p_batt = 0.3, 60e3
@@ -823,6 +855,15 @@ def test_signature_names_units_and_run_time_defaults(bwd, ext):
     assert bwd.signature.x == (("soc", "-"),) and bwd.signature.u == ext.signature.u
 
 
+def test_default_p_takes_the_aux_power_of_the_parameter_set():
+    """``default_p`` carries ``battery.aux_power_w`` of the model's parameter set (the built-in bus
+    has 0 W, the signature's default), and ``evaluate`` without ``p`` adds it to the battery power."""
+    m = build_model("bwd", P.replace({"battery.aux_power_w": 1500.0}))
+    np.testing.assert_array_equal(m.default_p(), [1500.0])  # BWD's only run-time parameter
+    x, u, v = [0.3], m.u_vector(0.0, 0, 3), [800.0, 12.0, 12.0]
+    assert one(m, x, u, v)["p_batt_w"] - one(m, x, u, v, [0.0])["p_batt_w"] == pytest.approx(1500.0, rel=1e-12)
+
+
 def test_encoder_columns_of_scalars_arrays_and_nothing(ext):
     enc = ext.encoder
     assert enc.x(0.3).shape == (14,) and enc.u(10.0, 1, 3).shape == (15,)
@@ -832,6 +873,14 @@ def test_encoder_columns_of_scalars_arrays_and_nothing(ext):
     U = enc.u([10.0, 20.0], 1, 3)
     np.testing.assert_array_equal(U[:, 1], np.r_[20.0, 1.0, np.eye(12)[2], 0.0])
     assert enc.u([], [], []).shape == (15, 0) and enc.x([], [], []).shape == (14, 0)
+
+
+def test_x_vector_defaults_to_engine_off_in_gear_1(bwd, ext):
+    """``x_vector(soc)`` is the state of a bus whose engine was off in gear 1 before the step (the
+    defaults of ``Encoder.x``); given, the previous engine status and gear are one-hot encoded."""
+    np.testing.assert_array_equal(ext.x_vector(0.3), np.r_[0.3, 0.0, np.eye(12)[0]])
+    np.testing.assert_array_equal(ext.x_vector(0.3, 1, 4), np.r_[0.3, 1.0, np.eye(12)[3]])
+    np.testing.assert_array_equal(bwd.x_vector(0.3), [0.3])
 
 
 def test_rounded_engine_curves_round_their_interior_corners():
@@ -857,6 +906,29 @@ def test_step_function_names_name_the_generated_c(bwd, ext):
     """``phev-ocp model KIND --codegen DIR`` writes ``<step name>.c``: step_bwd.c, step_ext_bwd.c."""
     assert (bwd.step.name(), ext.step.name()) == ("step_bwd", "step_ext_bwd")
     assert bwd.step.name_in() == ext.step.name_in() == ["x", "u", "v", "p"]
+
+
+def test_step_outputs_with_given_transients_use_them_in_the_torque_balance(ext):
+    """``step_outputs(..., transients=(r_c, tau))``, the NLP's lifted relaxation: the delivered
+    engine torque is (1 - r_c) tau_eR (eq. 15) and the M/G takes tau_is + tau - tau_e (eq. 16), at
+    a point where the model's own r_c and transient torque are 0 (engine on in gear 6 before and
+    after, constant speed)."""
+    import casadi as ca
+
+    from phev_ocp.models.powertrain import step_outputs
+
+    own = _ext_point(ext, 1, 6, 1, 6, 20.0, 20.0, tau_eR=200.0)
+    assert own["r_c"] == 0.0 and own["tau_transient_nm"] == 0.0 and own["tau_e_nm"] == 200.0
+    s = ext.signature
+    x, u, v, p = (ca.SX.sym(n, len(getattr(s, n))) for n in "xuvp")
+    out = step_outputs(ext.components, True, x, u, v, p, ext.dt_s, (0.25, 10.0))
+    names = ("tau_e_nm", "delta_tau_e_nm", "tau_mg_nm", "tau_is_nm")
+    f = ca.Function("f", [x, u, v, p], [out[n] for n in names])
+    got = dict(zip(names, (float(r) for r in f(ext.x_vector(0.3, 1, 6), ext.u_vector(200.0, 1, 6),
+                                                [1500.0, 20.0, 20.0], ext.default_p()))))
+    assert (got["tau_e_nm"], got["delta_tau_e_nm"]) == (pytest.approx(150.0, rel=1e-12), pytest.approx(50.0, rel=1e-12))
+    assert got["tau_is_nm"] == pytest.approx(own["tau_is_nm"], rel=1e-12)
+    assert got["tau_mg_nm"] == pytest.approx(own["tau_is_nm"] + 10.0 - 150.0, rel=1e-12)
 
 
 def test_engine_braking_cut_delivers_no_engine_torque_while_braking():

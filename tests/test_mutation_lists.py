@@ -83,4 +83,4 @@ def test_score_counts_a_known_results_list():
     assert (r["mutants"], r["checked"], r["killed"], r["not killed"], r["equivalent"], r["gap"], r["no verdict"],
             r["not checked"]) == (5, 4, 1, 3, 1, 1, 1, 1)
     assert res["missing"] == ["phev_ocp.results.x_f__mutmut_3"]
-    assert "| results.py | 5 | 4 | 1 | 3 | 1 | 1 | 0 | 1 | 1 | 25.0 % | 66.7 % |" in score.markdown(res)
+    assert "| results.py | 5 | 4 | 1 | 3 | 1 | 0 | 1 | 0 | 1 | 1 | 25.0 % | 66.7 % |" in score.markdown(res)

@@ -22,11 +22,11 @@ MARGINS = ("a", "b")
 
 
 def make_log(engine_on, gear, *, known=True, en_prev0=0, gear_prev0=1, speed_kmh=None, fuel_kg=None,
-             margins=None, dt_s=1.0, deficit=0.0, deficit_tol=float("inf")):
+             margins=None, dt_s=1.0, deficit=0.0, deficit_tol=float("inf"), notices=()):
     n = len(gear)
     info = PlantInfo(name="test-plant", cycle="hand-made", dt_s=dt_s, n_steps=n, margin_names=MARGINS,
                      previous_mode_known=known, fuel_density_kg_per_l=DENSITY, speed_deficit_kmh=deficit,
-                     worst_deficit_step=0, speed_deficit_tol_kmh=deficit_tol)
+                     worst_deficit_step=0, speed_deficit_tol_kmh=deficit_tol, notices=notices)
     log = PlantLog(info, State(0.31, en_prev0, gear_prev0))
     speed = np.full(n, 36.0) if speed_kmh is None else np.asarray(speed_kmh, float)
     fuel = np.full(n, 1e-4) if fuel_kg is None else np.asarray(fuel_kg, float)
@@ -72,6 +72,11 @@ def test_counts_without_the_previous_mode():
     assert r.summary["n_gear_shifts"] == 2
     r = summary(make_log([0, 1, 1], [3, 3, 3], known=False, en_prev0=1, gear_prev0=9))
     assert (r.summary["n_engine_on"], r.summary["n_gear_shifts"]) == (1, 0)
+    # the first gear is the one before step 0: only the shift 3->4 at step 1 counts
+    r = summary(make_log([0, 0, 0], [3, 4, 4], known=False, en_prev0=0, gear_prev0=4))
+    assert r.summary["n_gear_shifts"] == 1
+    r = summary(make_log([], [], known=False, en_prev0=1, gear_prev0=3))
+    assert (r.summary["n_engine_on"], r.summary["n_gear_shifts"], r.summary["n_steps"]) == (0, 0, 0)
 
 
 def test_standstill_counts_nothing_and_the_first_start_after_it_counts():
@@ -114,12 +119,29 @@ def test_a_violated_bound_is_infeasible_and_named():
     # within the tolerance it is not a violation
     m[1, 4] = -1e-7
     assert summary(make_log(EN, GEAR, margins=m)).status == "ok"
+    # a bound met exactly (margin 0, e.g. the engine-off torque reference at its minimum 0) is
+    # not violated, even with no tolerance
+    m[1, 4] = 0.0
+    r = summary(make_log(EN, GEAR, margins=m), feasibility_tol=0.0)
+    assert (r.status, r.metadata["violated_bounds"]) == ("ok", [])
+
+
+def test_the_plant_notices_are_the_result_notices_unless_the_caller_gives_its_own():
+    said = ("hand-made: 2 steps asked for more wheel torque than the powertrain can deliver",)
+    r = summary(make_log(EN, GEAR, notices=said))
+    assert r.metadata["notices"] == list(said)
+    assert summary(make_log(EN, GEAR)).metadata["notices"] == []
+    r = summary(make_log(EN, GEAR, notices=said), metadata={"notices": ["the caller's"], "k": 1})
+    assert r.metadata["notices"] == ["the caller's"] and r.metadata["k"] == 1
 
 
 def test_a_speed_deficit_beyond_its_tolerance_is_infeasible():
     assert summary(make_log(EN, GEAR, deficit=0.5, deficit_tol=1.0)).status == "ok"
     r = summary(make_log(EN, GEAR, deficit=1.5, deficit_tol=1.0))
     assert r.status == "infeasible" and "lags it by 1.5 km/h" in r.message
+    # max_speed_deficit_kmh = 0 allows no lag: a run that follows the cycle exactly is ok
+    assert summary(make_log(EN, GEAR, deficit=0.0, deficit_tol=0.0)).status == "ok"
+    assert summary(make_log(EN, GEAR, deficit=1e-3, deficit_tol=0.0)).status == "infeasible"
 
 
 # ------------------------------------------------------------------ the Result's files ---------
@@ -222,6 +244,13 @@ def test_arrays_and_to_pandas_hold_the_trajectory(monkeypatch):
         np.testing.assert_array_equal(v, np.asarray(r.trajectory[k]))
 
 
+def test_to_pandas_without_pandas_says_how_to_get_it(monkeypatch):
+    # None in sys.modules makes ``import pandas`` raise ImportError, as where it is not installed
+    monkeypatch.setitem(sys.modules, "pandas", None)
+    with pytest.raises(ImportError, match=r"to_pandas needs pandas: pip install pandas"):
+        hand_result().to_pandas()
+
+
 # ------------------------------------------------------------------ result_from_controls ---------
 def _standstill_inputs(n):
     from phev_ocp.models.inputs import ExternalInputs
@@ -251,6 +280,32 @@ def test_result_from_controls_passes_message_soc_target_and_tolerance():
     assert r.status == "infeasible"
     assert r.message.startswith("given; re-simulation violates engine_torque_min_nm by -0.5 at step 1 ")
     assert r.metadata["violated_bounds"] == [{"bound": "engine_torque_min_nm", "worst": -0.5, "step": 1}]
+
+
+def test_result_from_controls_defaults_and_what_it_hands_on():
+    """Without a message or tolerance the Result has no message of its own and the default
+    tolerance (1e-6) sees the 0.5 Nm violation; the caller's metadata, summary entries and run-time
+    parameters reach the Result.  ``p_batt_w`` is eq. 7 + the auxiliary load, so a 5 kW
+    ``aux_power_w`` adds 5 kW to the battery power of every step."""
+    from phev_ocp.models import build_model
+    from phev_ocp.results import controls_matrix, result_from_controls
+
+    bwd = build_model("bwd")
+    U = controls_matrix(bwd, [0.0, -0.5, 0.0], [0, 0, 0], [1, 1, 1])
+    r = result_from_controls(bwd, _standstill_inputs(3), bwd.x_vector(0.5), U, method="hand", cycle="c")
+    assert r.status == "infeasible"
+    assert r.message.startswith("re-simulation violates engine_torque_min_nm by -0.5 at step 1 ")
+    U = controls_matrix(bwd, [0.0, 0.0, 0.0], [0, 0, 0], [1, 1, 1])
+    r0 = result_from_controls(bwd, _standstill_inputs(3), bwd.x_vector(0.5), U, method="hand", cycle="c")
+    r = result_from_controls(bwd, _standstill_inputs(3), bwd.x_vector(0.5), U, method="hand", cycle="c",
+                             metadata={"solver": "by hand"}, summary_extra={"iterations": 7}, p=[5000.0])
+    assert (r0.status, r0.message, r.status, r.message) == ("ok", "", "ok", "")
+    assert r.metadata["solver"] == "by hand" and r.summary["iterations"] == 7
+    np.testing.assert_allclose(r.trajectory["battery_power_kw"] - r0.trajectory["battery_power_kw"], 5.0, rtol=1e-12)
+    # a solve that failed stays failed, however clean its re-simulation
+    r = result_from_controls(bwd, _standstill_inputs(3), bwd.x_vector(0.5), U, method="hand", cycle="c",
+                             status="failed", message="solver stopped")
+    assert (r.status, r.message) == ("failed", "solver stopped")
 
 
 # ------------------------------------------------------------------ result_from_log, column by column ---------
@@ -307,7 +362,8 @@ def test_steps_cut_by_the_plant_set_the_speed_deficit():
     cycle's own, at its step."""
     cols = {k: v * 2 for k, v in TWO_STEPS.items()}
     cols["time_s"] = [0.0, 0.5, 1.0, 1.5]
-    cols.update(speed_lag_kmh=[0.0, 0.8, 2.5, 1.0], torque_deficit_nm=[0.0, 50.0, 0.0, 10.0])
+    # any torque cut counts, a fraction of a N m too
+    cols.update(speed_lag_kmh=[0.0, 0.8, 2.5, 1.0], torque_deficit_nm=[0.0, 50.0, 0.0, 0.25])
     r = summary(_log_of(cols, deficit=0.5, deficit_step=3, deficit_tol=3.0))
     assert (r.status, r.summary["speed_deficit_kmh"], r.summary["n_plant_saturated_steps"]) == ("ok", 2.5, 2)
     r = summary(_log_of(cols, deficit=0.5, deficit_step=3, deficit_tol=2.0))
@@ -336,6 +392,9 @@ def test_a_non_finite_fuel_or_soc_is_infeasible(column, k):
     cols[column] = [float("nan") if i == k else v for i, v in enumerate(cols[column])]
     r = summary(_log_of(cols))
     assert (r.status, r.message) == ("infeasible", f"the plant reports a non-finite fuel or SoC at step {k}")
+    # a message of the caller's is kept before it
+    r = summary(_log_of(cols), message="converged")
+    assert r.message == f"converged; the plant reports a non-finite fuel or SoC at step {k}"
     # a run that failed already keeps its status and message
     r = summary(_log_of(cols), status="failed", message="solver stopped")
     assert (r.status, r.message) == ("failed", "solver stopped")

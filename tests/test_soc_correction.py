@@ -74,3 +74,17 @@ def test_eq41_without_spread_in_final_soc_has_no_slope(monkeypatch):
     out = cl.soc_corrected_fuel(lambda soc_r: soc_r, PLANT, START, 0.30, _result(0.29, 2.0),
                                 offsets=(-0.02, 0.0, 0.02))
     assert math.isnan(out["fuel_corr_delta_v_f_l"]) and math.isnan(out["fuel_corr_l"])
+
+
+def test_eq41_progress_names_each_run_by_its_soc_reference_offset(monkeypatch):
+    # each closed-loop run of eq. 41 (minutes each on the forward plant) is labelled on the
+    # progress bar by its offset from SoC_R, signed, 3 decimals
+    labels = []
+
+    def fake_simulate(controller, plant, initial_state, desc=None):
+        labels.append(desc)
+        return _result(controller, 2.0 + 5.0 * controller)
+
+    monkeypatch.setattr(cl, "simulate", fake_simulate)
+    cl.soc_corrected_fuel(lambda soc_r: soc_r, PLANT, START, 0.30, _result(0.29, 2.0), offsets=(-0.02, 0.0, 0.015))
+    assert labels == ["eq. 41 run SoC_R-0.020", "eq. 41 run SoC_R+0.000", "eq. 41 run SoC_R+0.015"]

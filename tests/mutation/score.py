@@ -2,14 +2,15 @@
 
 Reads mutmut's statuses (``mutmut results --all true`` in the run's folder, a file or stdin) and the
 verdicts of ``tests/mutation/verdicts.csv`` (``name,verdict,note``; ``verdict`` one of
-``equivalent``, ``round-off``, ``gap``; a gap's note names its entry of
-``listed_mutations.GAP_MUTATIONS``), and prints, per module of the default selection (``sample.DEFAULT``):
+``equivalent``, ``round-off``, ``gap``, ``caught``; a gap's note names its entry of
+``listed_mutations.GAP_MUTATIONS``; ``caught`` is a mutant mutmut stopped at its time limit that a
+named test fails on when run without one), and prints, per module of the default selection (``sample.DEFAULT``):
 the mutants, how many mutmut killed, how many survived (or timed out, or no test reached), how
 many are not checked yet, and the survivors' verdicts.  The scores:
 
 * raw: killed / checked;
-* with the verdicts: (killed + gaps, each now caught by a named test) / (checked - equivalent);
-  a round-off survivor stays a survivor.
+* with the verdicts: (killed + gaps, each now caught by a named test, + caught) / (checked -
+  equivalent); a round-off survivor stays a survivor.
 
 ``--strict`` exits 1 when a checked mutant that mutmut did not kill has no verdict, or when a
 mutant is not checked yet.
@@ -28,7 +29,7 @@ from pathlib import Path
 from sample import DEFAULT, EXCLUDE  # noqa: E402  (run as a script from this folder)
 
 HERE = Path(__file__).resolve().parent
-VERDICTS = ("equivalent", "round-off", "gap")
+VERDICTS = ("equivalent", "round-off", "gap", "caught")
 
 
 def read_statuses(lines) -> dict[str, str]:
@@ -93,11 +94,12 @@ def _pct(a, b):
 
 
 def markdown(result: dict) -> str:
-    cols = ("mutants", "checked", "killed", "not killed", "gap", "equivalent", "round-off", "no verdict", "not checked")
+    cols = ("mutants", "checked", "killed", "not killed", "gap", "caught", "equivalent", "round-off", "no verdict",
+            "not checked")
     L = ["| module | " + " | ".join(cols) + " | score (raw) | score (verdicts) |",
          "|---" * (len(cols) + 3) + "|"]
     for mod, r in list(result["rows"].items()) + [("**all**", result["total"])]:
-        adj = _pct(r["killed"] + r["gap"], r["checked"] - r["equivalent"])
+        adj = _pct(r["killed"] + r["gap"] + r["caught"], r["checked"] - r["equivalent"])
         L.append(f"| {mod} | " + " | ".join(str(r[c]) for c in cols) + f" | {_pct(r['killed'], r['checked'])} | {adj} |")
     return "\n".join(L)
 
