@@ -63,9 +63,12 @@ if [ "$resume" = 1 ]; then
     selection=("$@")
     [ -n "${MUTMUT_SAMPLE:-}" ] && selection=('*')
     "$mutmut" results --all true 2>/dev/null \
-        | python "$repo/tests/mutation/sample.py" --fraction "${MUTMUT_SAMPLE:-1}" --seed "${MUTMUT_SEED:-21}" \
-            --pending --globs "${selection[@]}" > "$work/pending.txt" || exit 2
-    [ -n "${MUTMUT_SAMPLE:-}" ] && grep -Fxf "$work/sample.txt" "$work/pending.txt" > "$work/pending.tmp" && mv "$work/pending.tmp" "$work/pending.txt"
+        | python "$repo/tests/mutation/sample.py" --fraction 1 --pending --globs "${selection[@]}" \
+        > "$work/pending.txt" || exit 2
+    if [ -n "${MUTMUT_SAMPLE:-}" ]; then  # the sample's pending mutants only (none is a valid answer)
+        grep -Fxf "$work/sample.txt" "$work/pending.txt" > "$work/pending.tmp" || true
+        mv "$work/pending.tmp" "$work/pending.txt"
+    fi
     echo "not checked yet: $(grep -c . "$work/pending.txt") mutants"
     mapfile -t names < "$work/pending.txt"
     [ ${#names[@]} -eq 0 ] && names=('phev_ocp.no_such_module.*')
