@@ -46,6 +46,11 @@ def identified_overrides(found: dict) -> dict:
     return {f"transient.{k}": float(v) for k, v in found["values"].items()}
 
 
+def problem_sets(overrides: dict) -> dict:
+    """``--set`` keys of a problem that override these vehicle parameters."""
+    return {f"param_overrides.{k}": v for k, v in overrides.items()}
+
+
 def validate_cycle(cycle: str, preset: str, overrides: dict, work: Path, codegen: bool = True,
                    cycle_path: str | None = None) -> dict:
     """DP of each run of ``RUNS`` on ``cycle``, its controls replayed on FWD; returns per run the
@@ -60,9 +65,9 @@ def validate_cycle(cycle: str, preset: str, overrides: dict, work: Path, codegen
         if cycle_path:
             sets["cycle"] = cycle_path
         if model == "ext-bwd":
-            sets.update({f"param_overrides.{k}": v for k, v in EXT_BWD_TERMS.items()})
+            sets.update(problem_sets(EXT_BWD_TERMS))
         if ident:
-            sets.update({f"param_overrides.{k}": v for k, v in overrides.items()})
+            sets.update(problem_sets(overrides))
         prob = load_problem(problems_dir() / f"{cycle}_{model.replace('-', '_')}.yaml", sets)
         t0 = time.perf_counter()
         dp = solve(prob)

@@ -44,14 +44,14 @@ def reproduce_table2(args) -> int:
     from ..problem import load_problem, problems_dir, solve
     from ..progress import note
     from ..fileio import atomic_write_text
-    from .fig15 import identified_overrides
+    from .fig15 import identified_overrides, problem_sets
 
     fast = bool(getattr(args, "fast", False))
     preset = "dp_fast" if fast else "dp_paper"
     out = Path(getattr(args, "out", None) or project_root() / "docs" / "results")
     out.mkdir(parents=True, exist_ok=True)
     found = identify.load_or_identify(out, load_params(), quick=fast)
-    ident = {f"param_overrides.{k}": v for k, v in identified_overrides(found).items()}
+    ident = problem_sets(identified_overrides(found))
     rows = []
     for cyc in CYCLES:
         for model, (model_name, use_id, _) in RUNS.items():

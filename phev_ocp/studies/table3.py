@@ -97,7 +97,7 @@ def reproduce_table3(args) -> int:
     from ..fileio import atomic_write_text
     from ..params import load_params
     from ..registry import load_plugins
-    from .fig15 import identified_overrides
+    from .fig15 import identified_overrides, problem_sets
 
     load_plugins()
     preset = "dp_fast" if args.fast else "dp_paper"
@@ -105,7 +105,7 @@ def reproduce_table3(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     found = identify.load_or_identify(out, load_params(), quick=bool(args.fast))
-    ident = {f"param_overrides.{k}": v for k, v in identified_overrides(found).items()}
+    ident = problem_sets(identified_overrides(found))
     report = {"dp_preset": preset, "cycles": {},
               "identified": {"values": found["values"], "defaults": found["defaults"],
                              "n_experiments": found.get("n_experiments"), "quick": bool(found.get("quick")),
